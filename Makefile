@@ -1,0 +1,27 @@
+# nlospipe: two commands on a fresh machine.
+#   make test   set up .venv, then run the test suite
+#   make demo   set up .venv, then simulate -> reconstruct -> render on the simulated rig
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+RUN    ?= run
+
+.PHONY: setup test demo bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest
+
+demo: $(STAMP)
+	bash scripts/demo.sh $(BIN)/nlospipe $(RUN)
+
+clean:
+	rm -rf $(VENV) run .pytest_cache

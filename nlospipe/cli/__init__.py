@@ -1,0 +1,41 @@
+"""The ``nlospipe`` command line: one thin typer command per pipeline stage.
+
+Commands import their heavy dependencies inside the function body, so ``nlospipe --help``
+starts fast and ``capture`` never loads the solver stack.
+"""
+
+from __future__ import annotations
+
+import typer
+
+from nlospipe import __version__
+from nlospipe.cli import info as _info
+from nlospipe.cli import simulate as _simulate
+
+app = typer.Typer(
+    name="nlospipe",
+    help="See around corners with a PMD time-of-flight camera (Heide et al., Diffuse Mirrors, CVPR 2014). "
+         "Units: metres, nanoseconds, MHz, degrees; stores are zarr 3 folders.",
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+app.add_typer(_simulate.app, name="simulate")
+app.command("info")(_info.info)
+
+
+def _version(value: bool):
+    if value:
+        typer.echo(f"nlospipe {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                       help="print the version and exit")):
+    """nlospipe: non-line-of-sight reconstruction pipeline."""
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()

@@ -1,0 +1,44 @@
+"""Shared pieces of the CLI commands: error handling and common options."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import typer
+
+from nlospipe.errors import NlosError
+
+
+def user_errors(command):
+    """Turn an :class:`NlosError` into ``error: <message>`` on stderr and exit status 1.
+
+    Ctrl-C exits with status 130 and says that no output was written (stores are
+    written atomically, so an interrupted command leaves no half-written output).
+    """
+
+    @functools.wraps(command)
+    def wrapper(*args, **kwargs):
+        from nlospipe.cli.display import console
+
+        try:
+            return command(*args, **kwargs)
+        except NlosError as exc:
+            console.print(f"[bold red]error:[/] {exc}")
+            raise typer.Exit(1) from None
+        except KeyboardInterrupt:
+            console.print("[bold red]interrupted[/]: no output store was written")
+            raise typer.Exit(130) from None
+
+    return wrapper
+
+
+def load_rig_option(path: Path):
+    from nlospipe.rig.config import load_rig
+
+    return load_rig(path)
+
+
+RIG_HELP = "rig description (TOML), e.g. calib/rigs/paper.toml"
+OUTPUT_HELP = "output store folder (zarr); refused if it exists, unless --overwrite"
+OVERWRITE_HELP = "replace an existing output store (only after the new one is complete)"

@@ -1,0 +1,53 @@
+"""``nlospipe info``: summarise and validate a store."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from nlospipe.cli.common import user_errors
+
+
+@user_errors
+def info(
+    store: Path = typer.Argument(..., help="store folder to summarise and validate"),
+    quick: bool = typer.Option(False, "--quick", help="skip re-reading the arrays for the checksum"),
+    as_json: bool = typer.Option(False, "--json", help="print the provenance record as JSON"),
+):
+    """Print a readable summary of STORE and validate it (kind, schema, arrays, content checksum)."""
+    from rich.table import Table
+
+    from nlospipe.cli.display import console
+    from nlospipe.stores.store import open_store
+
+    opened = open_store(store, verify=not quick, allow_partial=True)
+    record = opened.record
+    if as_json:
+        typer.echo(json.dumps(record, indent=2))
+        return
+    state = "complete" if record.get("complete") else "[yellow]partial[/]"
+    console.print(f"[bold]{opened.path}[/]: {record['kind']} store, schema v{record['schema_version']}, {state}")
+    console.print(f"  id {record['id']}, written {record['created']} by nlospipe {record['package_version']}")
+    if record.get("command"):
+        console.print(f"  command: {record['command']}")
+    if record.get("rig"):
+        console.print(f"  rig: {record['rig'].get('name')}")
+    for key, value in (record.get("settings") or {}).items():
+        console.print(f"  setting {key} = {value}")
+    for ref in record.get("inputs") or []:
+        console.print(f"  input {ref['kind']} {ref['path']} (id {ref['id'][:8]}, {str(ref['checksum'])[:19]}...)")
+    for key, value in (record.get("metadata") or {}).items():
+        if not isinstance(value, (dict, list)) or len(json.dumps(value)) < 100:
+            console.print(f"  {key}: {value}")
+    table = Table(title="arrays", show_lines=False)
+    for column in ("name", "shape", "dtype", "axes", "units"):
+        table.add_column(column)
+    for name in opened.array_names():
+        node = opened.group[name]
+        attrs = dict(node.attrs)
+        table.add_row(name, " x ".join(map(str, node.shape)), str(node.dtype), ", ".join(attrs.get("axes", [])),
+                      str(attrs.get("units", "")))
+    console.print(table)
+    console.print("checksum verified" if not quick else "checksum not verified (--quick)")

@@ -1,0 +1,108 @@
+"""``nlospipe simulate``: the built-in simulated rig."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, RIG_HELP, load_rig_option, user_errors
+
+app = typer.Typer(help="Simulate PMD captures of hidden scenes on a rig (no hardware needed).",
+                  no_args_is_help=True)
+
+SCENE_HELP = "hidden scene: letters, albedo, albedo_depth, mirror, tilted, heightfield, empty"
+FRAMES_HELP = "frames averaged per measurement (10 ms each on the paper rig)"
+SEED_HELP = "random seed of the noise and the surface sampling"
+AMBIENT_HELP = "ambient room light (irradiance from the rig file's ambient section) on or off"
+SAMPLES_HELP = "surface samples per voxel edge (sub-voxel sampling of the continuous scene)"
+
+
+def _scene_settings(scene, frames, seed, ambient, samples_per_voxel):
+    from nlospipe.errors import SettingsError
+    from nlospipe.scenes.catalog import SCENES
+    from nlospipe.stages.simulate import SceneSettings
+
+    if scene not in SCENES:
+        raise SettingsError(f"unknown scene {scene!r}; choose one of: {', '.join(SCENES)}")
+    if frames < 1:
+        raise SettingsError("--frames must be at least 1")
+    if samples_per_voxel < 1:
+        raise SettingsError("--samples-per-voxel must be at least 1")
+    return SceneSettings(scene, frames, seed, ambient, samples_per_voxel)
+
+
+@app.command("capture")
+@user_errors
+def capture(
+    rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
+    scene: str = typer.Option("letters", "--scene", help=SCENE_HELP),
+    frames: int = typer.Option(10, "--frames", help=FRAMES_HELP),
+    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    ambient: bool = typer.Option(True, "--ambient/--no-ambient", help=AMBIENT_HELP),
+    samples_per_voxel: int = typer.Option(4, "--samples-per-voxel", help=SAMPLES_HELP),
+    output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+):
+    """Simulate a noisy PMD capture (DN per pixel, frequency and phase) with ground truth."""
+    from nlospipe.cli.display import RichProgress, console
+    from nlospipe.stages.simulate import write_capture
+
+    settings = _scene_settings(scene, frames, seed, ambient, samples_per_voxel)
+    path = write_capture(load_rig_option(rig), settings, output, overwrite, RichProgress())
+    console.print(f"wrote capture store {path}")
+
+
+@app.command("calibration")
+@user_errors
+def calibration(
+    rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
+    frames: int = typer.Option(500, "--frames", help=FRAMES_HELP),
+    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    ambient: bool = typer.Option(True, "--ambient/--no-ambient", help=AMBIENT_HELP),
+    output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+):
+    """Simulate the calibration capture: a delay sweep (one delay per time bin, ns) of a directly lit wall patch."""
+    from nlospipe.cli.display import RichProgress, console
+    from nlospipe.errors import SettingsError
+    from nlospipe.stages.simulate import write_calibration_capture
+
+    if frames < 1:
+        raise SettingsError("--frames must be at least 1")
+    path = write_calibration_capture(load_rig_option(rig), frames, seed, output, ambient, overwrite, RichProgress())
+    console.print(f"wrote calibration_capture store {path}")
+
+
+@app.command("transient")
+@user_errors
+def transient(
+    rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
+    scene: str = typer.Option("letters", "--scene", help=SCENE_HELP),
+    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    samples_per_voxel: int = typer.Option(4, "--samples-per-voxel", help=SAMPLES_HELP),
+    output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+):
+    """Write the exact, noise-free transient (electrons per frame per time bin) of a scene."""
+    from nlospipe.cli.display import RichProgress, console
+    from nlospipe.stages.simulate import write_true_transient
+
+    settings = _scene_settings(scene, 1, seed, False, samples_per_voxel)
+    path = write_true_transient(load_rig_option(rig), settings, output, overwrite, RichProgress())
+    console.print(f"wrote transient store {path}")
+
+
+@app.command("correlation")
+@user_errors
+def correlation(
+    rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
+    output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+):
+    """Write the simulator's exact correlation matrix C (DN per electron) as a calibration store."""
+    from nlospipe.cli.display import console
+    from nlospipe.stages.simulate import write_true_calibration
+
+    path = write_true_calibration(load_rig_option(rig), output, overwrite)
+    console.print(f"wrote calibration store {path}")

@@ -1,0 +1,140 @@
+"""Geometry of a rig: pixel-to-wall map, validity mask, voxel grid, path lengths.
+
+Camera model: a pinhole at ``c`` with orthonormal axes (right ``r``, down ``d``,
+forward ``f``) built from ``look_at`` and ``up``. Pixel ``(row, col)`` has its
+centre at image coordinates ``(u, v) = (col + 0.5, row + 0.5)`` and the ray
+
+    dir = normalise(f + (u - cx)/fpx * r + (v - cy)/fpx * d)
+
+which meets the wall plane ``n . (x - o) = 0`` at ``w = c + s dir`` with
+``s = n . (o - c) / (n . dir)`` (paper Fig. 1a: one wall patch per pixel).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from nlospipe.errors import SettingsError
+from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid  # noqa: F401  (re-exported)
+from nlospipe.rig.config import Rig
+
+
+
+def unit(vector) -> np.ndarray:
+    vector = np.asarray(vector, dtype=np.float64)
+    return vector / np.linalg.norm(vector, axis=-1, keepdims=True)
+
+
+def camera_axes(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Right, down and forward unit vectors of the camera (world frame)."""
+    cam = rig.settings.camera
+    forward = unit(np.subtract(cam.look_at, cam.position))
+    right = np.cross(forward, unit(cam.up))
+    if np.linalg.norm(right) < 1e-9:
+        raise SettingsError("camera.up is parallel to the viewing direction")
+    right = unit(right)
+    down = np.cross(forward, right)
+    return right, down, forward
+
+
+def pixel_rays(rig: Rig) -> np.ndarray:
+    """Unit ray direction of every pixel centre, shape (height, width, 3)."""
+    cam = rig.settings.camera
+    right, down, forward = camera_axes(rig)
+    fpx = cam.focal_length_px
+    cx, cy = cam.principal_px or (cam.width_px / 2, cam.height_px / 2)
+    u = (np.arange(cam.width_px) + 0.5 - cx) / fpx
+    v = (np.arange(cam.height_px) + 0.5 - cy) / fpx
+    rays = forward + u[None, :, None] * right + v[:, None, None] * down
+    return unit(rays)
+
+
+def valid_pixel_mask(rig: Rig) -> np.ndarray:
+    """Boolean (height, width): False on the sensor's invalid border."""
+    cam = rig.settings.camera
+    mask = np.zeros((cam.height_px, cam.width_px), dtype=bool)
+    mask[cam.invalid_top : cam.height_px - cam.invalid_bottom, cam.invalid_left : cam.width_px - cam.invalid_right] = True
+    return mask
+
+
+@dataclass(frozen=True)
+class WallMap:
+    """Per-pixel wall points and normals, shape (height, width, 3) each, and validity."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    valid: np.ndarray
+
+    def valid_points(self) -> np.ndarray:
+        """(N, 3) wall points of the valid pixels, in row-major pixel order."""
+        return self.points[self.valid]
+
+    def valid_normals(self) -> np.ndarray:
+        return self.normals[self.valid]
+
+
+def wall_map(rig: Rig) -> WallMap:
+    """Wall point and normal of every pixel: loaded from ``wall.measured_map`` or ray-traced."""
+    wall = rig.settings.wall
+    cam = rig.settings.camera
+    valid = valid_pixel_mask(rig)
+    if wall.measured_map:
+        path = rig.resolve(wall.measured_map)
+        try:
+            data = np.load(path)
+            points, normals = np.asarray(data["points"], float), unit(data["normals"])
+        except (OSError, KeyError, ValueError) as exc:
+            raise SettingsError(f"wall.measured_map {str(path)!r}: cannot read 'points' and 'normals': {exc}") from exc
+        expected = (cam.height_px, cam.width_px, 3)
+        if points.shape != expected or normals.shape != expected:
+            raise SettingsError(f"wall.measured_map {str(path)!r}: arrays must have shape {expected}")
+        valid = valid & np.all(np.isfinite(points), axis=-1) & np.all(np.isfinite(normals), axis=-1)
+        return WallMap(points, normals, valid)
+    rays = pixel_rays(rig)
+    normal = unit(wall.normal)
+    origin = np.asarray(wall.origin, float)
+    position = np.asarray(cam.position, float)
+    denom = rays @ normal
+    if np.any(np.abs(denom) < 1e-9):
+        raise SettingsError("camera rays run parallel to the wall: check camera.look_at")
+    distance = ((origin - position) @ normal) / denom
+    if np.any(distance <= 0):
+        raise SettingsError("part of the camera's view does not meet the wall in front of it (check camera.fov_deg and look_at)")
+    points = position + distance[..., None] * rays
+    normals = np.broadcast_to(normal, points.shape).copy()
+    if (position - origin) @ normal < 0:
+        raise SettingsError("the camera is behind the wall (wall.normal must point towards the camera)")
+    return WallMap(points, normals, valid)
+
+
+def laser_spot_normal(rig: Rig) -> np.ndarray:
+    """The wall normal at the laser spot (the plane's normal)."""
+    return unit(rig.settings.wall.normal)
+
+
+def volume_grid(rig: Rig, voxel_size_m: float | None = None) -> VoxelGrid:
+    """Cubic voxels tiling the rig's hidden-volume box (the box is shrunk to whole voxels, centred)."""
+    vol = rig.settings.volume
+    size = voxel_size_m or vol.voxel_size_m
+    lo, hi = np.asarray(vol.min_corner, float), np.asarray(vol.max_corner, float)
+    counts = np.maximum(1, np.floor((hi - lo) / size + 1e-9).astype(int))
+    used = counts * size
+    start = lo + 0.5 * (hi - lo - used) + 0.5 * size
+    return VoxelGrid(tuple(float(s) for s in start), (float(size),) * 3, (int(counts[2]), int(counts[1]), int(counts[0])))
+
+
+def path_length_m(laser_origin, laser_spot, points, wall_points, camera_position) -> np.ndarray:
+    """Eq. 9 times c: ``|l0 - l| + |l - x| + |x - w| + |w - c|`` for every (point, wall point) pair.
+
+    ``points`` (M, 3) and ``wall_points`` (N, 3) give an (N, M) array in metres.
+    """
+    l0, l, c = (np.asarray(a, float) for a in (laser_origin, laser_spot, camera_position))
+    x = np.asarray(points, float)
+    w = np.asarray(wall_points, float)
+    first = np.linalg.norm(l0 - l)
+    to_x = np.linalg.norm(x - l, axis=-1)
+    x_to_w = np.linalg.norm(w[:, None, :] - x[None, :, :], axis=-1)
+    w_to_c = np.linalg.norm(w - c, axis=-1)
+    return first + to_x[None, :] + x_to_w + w_to_c[:, None]

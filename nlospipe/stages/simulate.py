@@ -1,0 +1,138 @@
+"""Store-level simulation: write ``capture``, ``calibration_capture``, ``transient`` and ``calibration`` stores."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nlospipe.progress import QUIET
+from nlospipe.rig.config import Rig
+from nlospipe.rig.geometry import volume_grid
+from nlospipe.simulator import rig_sim
+from nlospipe.simulator.noise import EXACT_FRAMES, TapModel
+from nlospipe.simulator.radiometry import ambient_electrons, signal_constant
+from nlospipe.stores.store import check_output_path, create_store
+
+
+@dataclass(frozen=True)
+class SceneSettings:
+    """What is simulated: ``scene`` name, noise ``seed``, ``frames`` averaged, ``ambient`` light on/off,
+    ``samples_per_voxel`` surface samples per voxel edge (sub-voxel sampling of the continuous surfaces)."""
+
+    scene: str
+    frames: int
+    seed: int = 0
+    ambient: bool = True
+    samples_per_voxel: int = 4
+
+
+def _rig_metadata(rig: Rig) -> dict:
+    taps = TapModel.from_sensor(rig.settings.sensor)
+    return {
+        "grid": volume_grid(rig).to_dict(),
+        "signal_constant_e_m2": signal_constant(rig),
+        "ambient_electrons_on_axis": ambient_electrons(rig),
+        "gain_e_per_dn": taps.gain_e_per_dn,
+        "full_scale_dn": taps.full_scale_dn,
+    }
+
+
+def _render(rig: Rig, settings: SceneSettings, progress, with_measurements: bool = True):
+    n_pixels = int(np.count_nonzero(rig_sim.wall_map(rig).valid))
+    with progress.task(f"rendering {settings.scene}", total=n_pixels) as advance:
+        return rig_sim.render_scene(rig, settings.scene, settings.seed, settings.samples_per_voxel,
+                                    settings.ambient, with_measurements, advance)
+
+
+def _put_truth(out, rendered) -> None:
+    for name in ("depth_m", "albedo", "coverage", "occupancy"):
+        out.put(f"truth/{name}", rendered.truth[name])
+    out.put("truth/transient", rendered.transient)
+
+
+def write_capture(rig: Rig, settings: SceneSettings, output: str | Path, overwrite: bool = False,
+                  progress=QUIET) -> Path:
+    """Simulate a noisy PMD capture of a scene and write it, with ground truth, as a ``capture`` store."""
+    output = check_output_path(output, overwrite)
+    rendered = _render(rig, settings, progress)
+    n_freq = len(rig.settings.pmd.frequencies_mhz)
+    with progress.task(f"reading out {settings.frames} frames", total=n_freq) as advance:
+        capture = rig_sim.add_noise(rig, rendered, settings.frames, settings.seed, progress=advance)
+    metadata = _rig_metadata(rig) | {
+        "source": "simulator",
+        "noise_model": "per-frame" if settings.frames <= EXACT_FRAMES else "aggregated",
+        "frames": settings.frames,
+        "integration_time_ms": rig.settings.sensor.integration_time_ms,
+        "surface_samples": rendered.sample_count,
+        "mean_signal_electrons": float(rendered.signal_e.mean()),
+        "mean_ambient_electrons": float(rendered.ambient_e.mean()),
+    }
+    with create_store(output, "capture", rig=rig.to_dict(), settings=asdict(settings), metadata=metadata,
+                      overwrite=overwrite) as out:
+        out.put("measurements", capture.measurements)
+        out.put("variance", capture.variance)
+        out.put("saturated", capture.saturated)
+        out.put("valid", capture.valid)
+        out.put("frequencies_mhz", rig.settings.pmd.frequencies_mhz)
+        out.put("phases_deg", rig.settings.pmd.phases_deg)
+        _put_truth(out, rendered)
+    return output
+
+
+def write_calibration_capture(rig: Rig, frames: int, seed: int, output: str | Path, ambient: bool = True,
+                              overwrite: bool = False, progress=QUIET) -> Path:
+    """Simulate the calibration delay sweep and write a ``calibration_capture`` store."""
+    output = check_output_path(output, overwrite)
+    with progress.task(f"delay sweep, {frames} frames", total=rig.settings.pmd.time_bins) as advance:
+        cal = rig_sim.simulate_calibration(rig, frames, seed, ambient, progress=advance)
+    metadata = _rig_metadata(rig) | {
+        "source": "simulator",
+        "frames": frames,
+        "direct_time_ns": cal.direct_time_ns,
+        "patch_rows": list(cal.patch[:2]),
+        "patch_cols": list(cal.patch[2:]),
+        "patch_signal_electrons": cal.patch_electrons,
+    }
+    settings = {"frames": frames, "seed": seed, "ambient": ambient}
+    with create_store(output, "calibration_capture", rig=rig.to_dict(), settings=settings, metadata=metadata,
+                      overwrite=overwrite) as out:
+        out.put("measurements", cal.measurements)
+        out.put("intensity", cal.intensity)
+        out.put("saturated_fraction", cal.saturated_fraction)
+        out.put("delays_ns", cal.delays_ns)
+        out.put("frequencies_mhz", rig.settings.pmd.frequencies_mhz)
+        out.put("phases_deg", rig.settings.pmd.phases_deg)
+    return output
+
+
+def write_true_transient(rig: Rig, settings: SceneSettings, output: str | Path, overwrite: bool = False,
+                         progress=QUIET) -> Path:
+    """Write the noise-free transient of a scene as a ``transient`` store (for developing reconstruct)."""
+    output = check_output_path(output, overwrite)
+    rendered = _render(rig, settings, progress, with_measurements=False)
+    metadata = _rig_metadata(rig) | {"source": "simulator (exact, noise-free)", "method": "exact"}
+    with create_store(output, "transient", rig=rig.to_dict(), settings=asdict(settings), metadata=metadata,
+                      overwrite=overwrite) as out:
+        out.put("transient", rendered.transient)
+        out.put("time_ns", rig.settings.pmd.time_ns)
+        out.put("wall_points", rendered.wall_points)
+        out.put("wall_normals", rendered.wall_normals)
+        out.put("pixel_index", rendered.pixel_index)
+        _put_truth(out, rendered)
+    return output
+
+
+def write_true_calibration(rig: Rig, output: str | Path, overwrite: bool = False) -> Path:
+    """Write the simulator's exact binned correlation matrix as a ``calibration`` store."""
+    output = check_output_path(output, overwrite)
+    pmd = rig.settings.pmd
+    metadata = _rig_metadata(rig) | {"source": "simulator (exact)", "model": pmd.correlation}
+    with create_store(output, "calibration", rig=rig.to_dict(), settings={"model": pmd.correlation},
+                      metadata=metadata, overwrite=overwrite) as out:
+        out.put("correlation", rig_sim.true_correlation_matrix(rig))
+        out.put("frequencies_mhz", pmd.frequencies_mhz)
+        out.put("phases_deg", pmd.phases_deg)
+        out.put("time_ns", pmd.time_ns)
+    return output

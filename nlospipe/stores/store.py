@@ -1,0 +1,331 @@
+"""Create, open and validate nlospipe stores (zarr 3 directory groups).
+
+Provenance record
+-----------------
+The root group attribute ``nlospipe`` is a JSON object::
+
+    kind            one of schema.KINDS
+    schema_version  int, the format this store follows (schema.SCHEMA_VERSION when written)
+    id              uuid4 string, unique per store
+    created         ISO 8601 UTC time the write finished
+    package_version nlospipe version that wrote it
+    command         the command line that wrote it (for reproductions)
+    complete        true once every array is written (false: an interrupted or partial store)
+    rig             the rig settings (plain dict) or null
+    settings        the settings of the stage that wrote it
+    inputs          [{id, kind, path, checksum}] of every store it was made from
+    metadata        kind-specific attributes (voxel grid, geometry hash, ...)
+    checksum        "sha256:<hex>" over every array (name, dtype, shape, bytes; sorted by name)
+
+Atomic writes
+-------------
+A store is written into a sibling folder ``<out>.tmp-<uuid>`` and renamed onto ``<out>``
+only after its last array and its record are on disk, so an interrupted write leaves a
+``.tmp-`` folder and never a store that looks complete. An existing ``<out>`` is replaced
+only with ``overwrite=True``, and only after the new store is complete.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import shutil
+import sys
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from nlospipe import __version__
+from nlospipe.errors import OutputExistsError, StoreError
+from nlospipe.stores.schema import KINDS, SCHEMA_VERSION, TRUTH_ARRAYS, ArraySpec
+
+RECORD_KEY = "nlospipe"
+
+
+def jsonable(value):
+    """Numpy scalars, arrays, tuples and paths as plain JSON types (recursively)."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    return value
+
+
+def _array_digest(hasher, name: str, data: np.ndarray) -> None:
+    data = np.ascontiguousarray(data)
+    if data.dtype.byteorder == ">":
+        data = data.astype(data.dtype.newbyteorder("<"))
+    hasher.update(f"{name}:{data.dtype.str}:{data.shape};".encode())
+    hasher.update(data.tobytes())
+
+
+def _spec_for(kind: str, name: str, extra: dict[str, ArraySpec]) -> ArraySpec:
+    for table in (extra, KINDS[kind], TRUTH_ARRAYS):
+        if name in table:
+            return table[name]
+    raise ValueError(f"array {name!r} has no spec for a {kind!r} store; pass it in extra_specs")
+
+
+def check_output_path(path: str | Path, overwrite: bool) -> Path:
+    """Fail early, before any work, if ``path`` exists and ``overwrite`` is false."""
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise OutputExistsError(f"output {str(path)!r} already exists; pass --overwrite to replace it")
+    if path.exists() and not path.is_dir():
+        raise StoreError(f"output {str(path)!r} exists and is not a store folder; refusing to replace it")
+    return path
+
+
+class StoreWriter:
+    """Collects the arrays of one store in a temporary folder; see :func:`create_store`."""
+
+    def __init__(self, tmp_path: Path, kind: str, extra_specs: dict[str, ArraySpec]):
+        import zarr
+
+        self.tmp_path = tmp_path
+        self.kind = kind
+        self.extra_specs = extra_specs
+        self.group = zarr.open_group(str(tmp_path), mode="w")
+        self._digests: dict[str, tuple] = {}
+        self.written: set[str] = set()
+
+    def put(self, name: str, data, chunks: tuple[int, ...] | None = None) -> None:
+        """Write array ``name`` (may contain ``/`` for a sub-group) with its schema's axes and units."""
+        spec = _spec_for(self.kind, name, self.extra_specs)
+        data = np.asarray(data, dtype=np.dtype(spec.dtype))
+        if data.ndim != len(spec.axes):
+            raise ValueError(f"array {name!r} must have {len(spec.axes)} axes {spec.axes}, got shape {data.shape}")
+        if chunks is None:
+            chunks = _default_chunks(data)
+        array = self.group.create_array(name, shape=data.shape, dtype=data.dtype, chunks=chunks,
+                                        fill_value=_fill_value(data.dtype))
+        if data.size:
+            array[...] = data
+        array.attrs.update({"axes": list(spec.axes), "units": spec.units, "description": spec.doc})
+        hasher = hashlib.sha256()
+        _array_digest(hasher, name, data)
+        self._digests[name] = hasher.digest()
+        self.written.add(name)
+
+    def checksum(self) -> str:
+        combined = hashlib.sha256()
+        for name in sorted(self._digests):
+            combined.update(self._digests[name])
+        return "sha256:" + combined.hexdigest()
+
+
+def _fill_value(dtype: np.dtype):
+    if dtype.kind == "b":
+        return False
+    if dtype.kind == "f":
+        return 0.0
+    return 0
+
+
+def _default_chunks(data: np.ndarray) -> tuple[int, ...]:
+    """Chunks of about 16 MiB, split along the first axis."""
+    if data.ndim == 0 or data.size == 0:
+        return tuple(max(1, s) for s in data.shape)
+    row_bytes = max(1, data[0].nbytes if data.shape[0] else data.itemsize)
+    rows = int(max(1, min(data.shape[0], (16 << 20) // row_bytes)))
+    return (rows,) + tuple(max(1, s) for s in data.shape[1:])
+
+
+@contextmanager
+def create_store(path: str | Path, kind: str, *, rig: dict | None, settings: dict,
+                 inputs: list["Store"] | tuple = (), metadata: dict | None = None,
+                 overwrite: bool = False, extra_specs: dict[str, ArraySpec] | None = None
+                 ) -> Iterator[StoreWriter]:
+    """Write a store atomically::
+
+        with create_store("run/x.zarr", "transient", rig=..., settings=...) as out:
+            out.put("transient", i)
+            ...
+
+    On a clean exit every required array must have been written; the record is saved
+    and the folder renamed onto ``path``. On an exception the temporary folder is
+    removed and ``path`` is left exactly as it was.
+    """
+    if kind not in KINDS:
+        raise ValueError(f"unknown store kind {kind!r}; known: {sorted(KINDS)}")
+    path = check_output_path(path, overwrite)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f"{path.name}.tmp-{uuid.uuid4().hex[:12]}")
+    writer = StoreWriter(tmp, kind, dict(extra_specs or {}))
+    try:
+        yield writer
+        missing = sorted(set(KINDS[kind]) - writer.written)
+        if missing:
+            raise ValueError(f"a {kind!r} store needs arrays {missing}")
+        record = {
+            "kind": kind,
+            "schema_version": SCHEMA_VERSION,
+            "id": str(uuid.uuid4()),
+            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "package_version": __version__,
+            "command": " ".join(Path(sys.argv[0]).name if i == 0 else a for i, a in enumerate(sys.argv)),
+            "complete": True,
+            "rig": jsonable(rig),
+            "settings": jsonable(settings),
+            "inputs": [store.reference() for store in inputs],
+            "metadata": jsonable(metadata or {}),
+            "checksum": writer.checksum(),
+        }
+        json.dumps(record)  # fail here, not in zarr, on anything that is not JSON
+        writer.group.attrs[RECORD_KEY] = record
+        _replace(tmp, path, overwrite)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _replace(tmp: Path, path: Path, overwrite: bool) -> None:
+    if path.exists():
+        if not overwrite:
+            raise OutputExistsError(f"output {str(path)!r} appeared while writing; pass --overwrite to replace it")
+        old = path.with_name(f"{path.name}.old-{uuid.uuid4().hex[:12]}")
+        path.rename(old)
+        tmp.rename(path)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        tmp.rename(path)
+
+
+@dataclass
+class Store:
+    """An opened, validated store (read-only)."""
+
+    path: Path
+    record: dict
+    group: object
+
+    @property
+    def kind(self) -> str:
+        return self.record["kind"]
+
+    @property
+    def id(self) -> str:
+        return self.record["id"]
+
+    @property
+    def settings(self) -> dict:
+        return self.record.get("settings") or {}
+
+    @property
+    def metadata(self) -> dict:
+        return self.record.get("metadata") or {}
+
+    @property
+    def rig(self) -> dict | None:
+        return self.record.get("rig")
+
+    def has(self, name: str) -> bool:
+        try:
+            self.group[name]
+        except KeyError:
+            return False
+        return True
+
+    def array(self, name: str) -> np.ndarray:
+        """Read array ``name`` fully into memory."""
+        try:
+            return np.asarray(self.group[name][...])
+        except KeyError as exc:
+            raise StoreError(f"store {str(self.path)!r} has no array {name!r}") from exc
+
+    def array_names(self) -> list[str]:
+        import zarr
+
+        return sorted(name for name, node in self.group.members(max_depth=None) if isinstance(node, zarr.Array))
+
+    def reference(self) -> dict:
+        """How an output store names this one among its ``inputs``."""
+        return {"id": self.id, "kind": self.kind, "path": str(self.path), "checksum": self.record.get("checksum")}
+
+    def compute_checksum(self) -> str:
+        combined = hashlib.sha256()
+        for name in self.array_names():
+            hasher = hashlib.sha256()
+            _array_digest(hasher, name, self.array(name))
+            combined.update(hasher.digest())
+        return "sha256:" + combined.hexdigest()
+
+
+def open_store(path: str | Path, kind: str | tuple[str, ...] | None = None, *, verify: bool = False,
+               allow_partial: bool = False) -> Store:
+    """Open and validate a store; every failure is a :class:`StoreError` that says which and why.
+
+    Parameters
+    ----------
+    kind
+        Expected kind(s); ``None`` accepts any.
+    verify
+        Also re-read every array and compare the content checksum (slow for big stores).
+    allow_partial
+        Accept a store whose record says ``complete: false`` (a partial capture).
+    """
+    import zarr
+
+    path = Path(path)
+    want = (kind,) if isinstance(kind, str) else kind
+    label = f"store {str(path)!r}"
+    if not path.exists():
+        raise StoreError(f"{label} does not exist")
+    if not path.is_dir():
+        raise StoreError(f"{label} is not a zarr store folder")
+    try:
+        group = zarr.open_group(str(path), mode="r")
+        record = dict(group.attrs).get(RECORD_KEY)
+    except Exception as exc:  # zarr raises several types for unreadable metadata
+        raise StoreError(f"{label} is damaged or not a zarr 3 store: {exc}") from exc
+    if not isinstance(record, dict) or "kind" not in record:
+        raise StoreError(f"{label} is not an nlospipe store (no '{RECORD_KEY}' record)")
+    version = record.get("schema_version")
+    if not isinstance(version, int):
+        raise StoreError(f"{label} is damaged: its record has no integer schema_version")
+    if version > SCHEMA_VERSION:
+        raise StoreError(f"{label} uses schema version {version}, newer than this nlospipe reads "
+                         f"({SCHEMA_VERSION}); upgrade nlospipe")
+    if record["kind"] not in KINDS:
+        raise StoreError(f"{label} has unknown kind {record['kind']!r}")
+    if want is not None and record["kind"] not in want:
+        raise StoreError(f"{label} is a {record['kind']!r} store, but a {' or '.join(repr(k) for k in want)} "
+                         f"store is needed here")
+    if not record.get("complete", False) and not allow_partial:
+        raise StoreError(f"{label} is partial (its write did not finish); "
+                         f"resume or re-create it")
+    store = Store(path, record, group)
+    for name, spec in KINDS[record["kind"]].items():
+        try:
+            node = group[name]
+        except KeyError:
+            raise StoreError(f"{label} is damaged: required array {name!r} is missing") from None
+        if not isinstance(node, zarr.Array):
+            raise StoreError(f"{label} is damaged: {name!r} is not an array")
+        if len(node.shape) != len(spec.axes):
+            raise StoreError(f"{label} is damaged: array {name!r} has {len(node.shape)} axes, expected "
+                             f"{len(spec.axes)} {spec.axes}")
+        if np.dtype(node.dtype) != np.dtype(spec.dtype):
+            raise StoreError(f"{label} is damaged: array {name!r} has dtype {node.dtype}, expected {spec.dtype}")
+    if verify:
+        try:
+            actual = store.compute_checksum()
+        except Exception as exc:
+            raise StoreError(f"{label} is damaged: reading its arrays failed: {exc}") from exc
+        if actual != record.get("checksum"):
+            raise StoreError(f"{label} is damaged: content checksum {actual[:19]}... does not match the "
+                             f"recorded {str(record.get('checksum'))[:19]}...")
+    return store
