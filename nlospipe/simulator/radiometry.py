@@ -48,7 +48,8 @@ def signal_constant(rig) -> float:
     watts_per_radiance = _etendue_factor(s.sensor)
     electrons_per_j = _photoelectrons_per_joule(s.sensor.quantum_efficiency, s.laser.wavelength_nm)
     t_s = s.sensor.integration_time_ms * 1e-3
-    return (s.wall.albedo**2 * s.laser.optical_power_w / np.pi**2) * watts_per_radiance * electrons_per_j * t_s
+    # three Lambertian 1/pi (laser spot, hidden element, wall); the etendue factor brings back one pi
+    return (s.wall.albedo**2 * s.laser.optical_power_w / np.pi**3) * watts_per_radiance * electrons_per_j * t_s
 
 
 def ambient_electrons(rig) -> float:

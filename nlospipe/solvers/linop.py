@@ -135,6 +135,12 @@ class Multiply(Linop):
     def __init__(self, shape, weights, dtype=np.float32):
         super().__init__(shape, shape, dtype)
         self.weights = np.asarray(weights, dtype=self.dtype)
+        try:
+            ok = np.broadcast_shapes(self.weights.shape, self.ishape) == self.ishape
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(f"Multiply: weights of shape {self.weights.shape} do not broadcast to {self.ishape}")
 
     def _forward(self, x):
         return x * self.weights
