@@ -61,6 +61,10 @@ class CameraSettings:
             raise ValueError("invalid_left + invalid_right leave no valid column")
         if self.invalid_top + self.invalid_bottom >= self.height_px:
             raise ValueError("invalid_top + invalid_bottom leave no valid row")
+        if np.linalg.norm(self.up) < 1e-9:
+            raise ValueError("up must not be the zero vector")
+        if np.linalg.norm(np.subtract(self.look_at, self.position)) < 1e-9:
+            raise ValueError("look_at must differ from position")
 
     @property
     def focal_length_px(self) -> float:
@@ -112,6 +116,9 @@ class PMDSettings:
     def __post_init__(self):
         if self.frequency_stop_mhz < self.frequency_start_mhz:
             raise ValueError("frequency_stop_mhz must be >= frequency_start_mhz")
+        span = (self.frequency_stop_mhz - self.frequency_start_mhz) / self.frequency_step_mhz
+        if abs(span - round(span)) > 1e-6:
+            raise ValueError("frequency_stop_mhz - frequency_start_mhz must be a whole number of frequency_step_mhz")
         if not self.phases_deg:
             raise ValueError("phases_deg must not be empty")
         if self.correlation == "measured" and not self.correlation_file:

@@ -25,6 +25,7 @@ import numpy as np
 
 from nlospipe.errors import SettingsError
 from nlospipe.scenes.surfaces import HeightField, Rectangle
+from nlospipe.simulator import streams
 
 SCENES = ("letters", "albedo", "albedo_depth", "mirror", "tilted", "heightfield", "empty")
 
@@ -125,7 +126,7 @@ def build_scene(name: str, box_lo, box_hi, seed: int = 0) -> list:
         (x0, y0), (x1, y1) = box.at(0.25, 0.25), box.at(0.75, 0.75)
         return [Rectangle(x0, x1, y0, y1, box.depth(0.5), 0.8, tilt_deg=30.0)]
     if name == "heightfield":
-        depth, gradient = _sinusoid_field(box, np.random.default_rng([seed, 7]))
+        depth, gradient = _sinusoid_field(box, streams.stream(seed, streams.HEIGHT_FIELD))
         (x0, y0), (x1, y1) = box.at(0.15, 0.15), box.at(0.85, 0.85)
         return [HeightField(x0, x1, y0, y1, depth, gradient, 0.8)]
     if name == "empty":

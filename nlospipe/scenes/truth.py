@@ -17,6 +17,7 @@ import numpy as np
 
 from nlospipe.grid import VoxelGrid
 from nlospipe.scenes.surfaces import SurfaceSamples
+from nlospipe.simulator import streams
 
 OCCUPIED_COVERAGE = 0.5
 """A column is truly occupied when at least this fraction of it is covered."""
@@ -27,7 +28,7 @@ def ground_truth(surfaces: list, grid: VoxelGrid, seed: int = 0) -> dict[str, np
     nz, ny, nx = grid.shape
     dx, dy, dz = grid.voxel_size
     ox, oy, oz = grid.origin
-    rng = np.random.default_rng([seed, 11])
+    rng = streams.stream(seed, streams.TRUTH_SAMPLES)
     samples = SurfaceSamples.concatenate([s.sample(min(dx, dy) / 8, rng, None) for s in surfaces])
     depth = np.full((ny, nx), np.nan, np.float32)
     albedo = np.zeros((ny, nx), np.float32)

@@ -2,7 +2,7 @@
 
 See ``docs/simulator.md`` for the physics and its derivation. All functions are pure
 given a seed: frequency ``f`` of a capture draws its noise from
-``numpy.random.default_rng([seed, f])``, so any subset of frequencies can be re-simulated
+``streams.stream(seed, CAPTURE_NOISE, f)`` (:mod:`nlospipe.simulator.streams`), so any subset of frequencies can be re-simulated
 identically (a resumed capture equals an uninterrupted one).
 """
 
@@ -19,6 +19,7 @@ from nlospipe.rig.geometry import laser_spot_normal, volume_grid, wall_map
 from nlospipe.scenes.catalog import build_scene
 from nlospipe.scenes.surfaces import SurfaceSamples
 from nlospipe.scenes.truth import ground_truth
+from nlospipe.simulator import streams
 from nlospipe.simulator.noise import TapModel, read_out
 from nlospipe.simulator.radiometry import ambient_electrons, signal_constant, vignetting
 from nlospipe.simulator.render import FineBins, RenderGeometry, render
@@ -58,7 +59,7 @@ def scene_samples(rig: Rig, scene: str, seed: int, samples_per_voxel: int) -> tu
     volume = rig.settings.volume
     surfaces = build_scene(scene, volume.min_corner, volume.max_corner, seed)
     spacing = volume.voxel_size_m / samples_per_voxel
-    rng = np.random.default_rng([seed, 3])
+    rng = streams.stream(seed, streams.SURFACE_SAMPLES)
     normal = np.asarray(rig.settings.wall.normal, float)
     return surfaces, SurfaceSamples.concatenate([s.sample(spacing, rng, normal) for s in surfaces])
 
@@ -117,7 +118,7 @@ def add_noise(rig: Rig, rendered: RenderedScene, frames: int, seed: int,
     total = (rendered.signal_e + rendered.ambient_e)[:, None]
     indices = range(n_freq) if frequency_indices is None else frequency_indices
     for f in indices:
-        rng = np.random.default_rng([seed, f])
+        rng = streams.stream(seed, streams.CAPTURE_NOISE, f)
         diff_e = rendered.difference_e[:, f * n_phase:(f + 1) * n_phase]
         mean, _, var, sat = read_out(np.broadcast_to(total, diff_e.shape), diff_e, frames, taps, rng)
         measurements[rows, cols, f] = mean
@@ -178,7 +179,7 @@ def simulate_calibration(rig: Rig, frames: int, seed: int = 0, ambient: bool = T
     n_freq, n_phase = len(s.pmd.frequencies_mhz), len(s.pmd.phases_deg)
     out = np.zeros((3, len(delays_ns), n_freq * n_phase))
     for k, delay in enumerate(delays_ns):
-        rng = np.random.default_rng([seed, 1_000_000 + k])
+        rng = streams.stream(seed, streams.CALIBRATION_NOISE, k)
         c = correlation.sample(direct_ns + delay).T                   # (pixels, M)
         total = np.broadcast_to((signal_e + ambient_e)[:, None], c.shape)
         diff, intensity, _, sat = read_out(total, signal_e[:, None] * c, frames, taps, rng)

@@ -190,6 +190,10 @@ def test_choice_outside_the_allowed_strings_is_named(tmp_path):
     ((("invalid_left = 1", "invalid_left = 23"),), "camera: invalid_left + invalid_right leave no valid column"),
     ((('correlation_file = "../correlation/pmd_correlation_ubc.npz"\n', ""),), "pmd: correlation = 'measured' needs correlation_file"),
     ((("normal = [0.0, 0.0, 1.0]", "normal = [0.0, 0.0, 0.0]"),), "wall: normal must not be the zero vector"),
+    ((("frequency_stop_mhz = 120.0", "frequency_stop_mhz = 117.0"),),
+     "pmd: frequency_stop_mhz - frequency_start_mhz must be a whole number of frequency_step_mhz"),
+    ((("up = [0.0, 1.0, 0.0]", "up = [0.0, 0.0, 0.0]"),), "camera: up must not be the zero vector"),
+    ((("look_at = [0.0, 0.0, 0.0]", "look_at = [1.0, 0.0, 2.0]"),), "camera: look_at must differ from position"),
 ])
 def test_cross_field_checks_name_their_table(tmp_path, edits, words):
     assert words in load_error(edited_rig(tmp_path, *edits))
