@@ -10,6 +10,7 @@ import typer
 
 from nlospipe import __version__
 from nlospipe.cli import info as _info
+from nlospipe.cli import reconstruct as _reconstruct
 from nlospipe.cli import simulate as _simulate
 
 app = typer.Typer(
@@ -21,6 +22,9 @@ app = typer.Typer(
     add_completion=False,
 )
 app.add_typer(_simulate.app, name="simulate")
+app.command("reconstruct")(_reconstruct.reconstruct)
+app.command("render")(_reconstruct.render)
+app.command("evaluate")(_reconstruct.evaluate)
 app.command("info")(_info.info)
 
 

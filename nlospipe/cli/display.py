@@ -17,10 +17,17 @@ class RichProgress:
     @contextmanager
     def task(self, description: str, total: float | None = None) -> Iterator[Callable[[float], None]]:
         columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                   TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())
+                   TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn(), TextColumn("{task.fields[status]}"))
         with Progress(*columns, console=console, transient=False) as bar:
-            task_id = bar.add_task(description, total=total)
-            yield lambda amount=1: bar.advance(task_id, amount)
+            task_id = bar.add_task(description, total=total, status="")
+
+            def advance(amount=1, status=None):
+                if status is None:
+                    bar.advance(task_id, amount)
+                else:
+                    bar.update(task_id, advance=amount, status=status)
+
+            yield advance
 
     def note(self, message: str) -> None:
         console.print(message)

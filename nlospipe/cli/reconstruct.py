@@ -1,0 +1,103 @@
+"""``nlospipe reconstruct``, ``render`` and ``evaluate``."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import typer
+
+from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, user_errors
+
+THRESHOLD_HELP = ("detection threshold on a column's peak value (albedo x covered fraction; a white board "
+                  "filling a voxel face reads about 0.8)")
+
+
+@user_errors
+def reconstruct(
+    input: Path = typer.Argument(..., help="transient store (pre-factored) or capture store (then --calibration)"),
+    output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
+    calibration: Path = typer.Option(None, "--calibration", help="calibration store (needed for a capture store)"),
+    voxel_size: float = typer.Option(None, "--voxel-size", help="voxel edge in metres (default: the rig's)"),
+    pixel_bin: int = typer.Option(0, "--pixel-bin", help="bin N x N pixels into one wall patch (0: auto, <= 1 voxel)"),
+    kernel: str = typer.Option("linear", "--kernel", help="time kernel of P: linear (2 bins) or gaussian (pulse)"),
+    operator: str = typer.Option("sparse", "--operator", help="sparse (cached CSR matrix) or procedural (matrix-free)"),
+    max_memory: float = typer.Option(8.0, "--max-memory", help="refuse a sparse P above this many GB"),
+    tv_weight: float = typer.Option(None, "--tv", help="lambda of the TV prior, relative to ||A^T b||_inf"),
+    l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf"),
+    heightfield: bool = typer.Option(True, "--heightfield/--no-heightfield", help="the omega height-field prior"),
+    nonnegative: bool = typer.Option(True, "--nonnegative/--signed", help="constrain v >= 0"),
+    rounds: int = typer.Option(3, "--irl1-rounds", help="IRL1 re-weighting rounds (paper: 3)"),
+    max_iter: int = typer.Option(None, "--max-iter", help="ADMM iterations per IRL1 round at most"),
+    variant: str = typer.Option("linearized", "--variant", help="linearized (paper Alg. 1) or exact ADMM v-step"),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+):
+    """Reconstruct the hidden volume (albedo x coverage per voxel) with ADMM + IRL1 (paper Alg. 1)."""
+    from dataclasses import replace
+
+    from nlospipe.cli.display import RichProgress, console
+    from nlospipe.errors import SettingsError
+    from nlospipe.solvers.admm import ADMMSettings
+    from nlospipe.stages.reconstruct import ReconstructSettings, reconstruct as run
+
+    if kernel not in ("linear", "gaussian"):
+        raise SettingsError(f"--kernel must be linear or gaussian, got {kernel!r}")
+    if operator not in ("sparse", "procedural"):
+        raise SettingsError(f"--operator must be sparse or procedural, got {operator!r}")
+    if voxel_size is not None and not (0.001 <= voxel_size <= 1.0):
+        raise SettingsError("--voxel-size must be between 0.001 and 1 m")
+    if pixel_bin < 0:
+        raise SettingsError("--pixel-bin must be 0 (auto) or positive")
+    solver = ADMMSettings()
+    changes = {k: v for k, v in (("tv_weight", tv_weight), ("l1_weight", l1_weight), ("max_iter", max_iter)) if v is not None}
+    try:
+        solver = replace(solver, heightfield=heightfield, nonnegative=nonnegative, irl1_rounds=rounds,
+                         variant=variant, **changes)
+    except ValueError as exc:
+        raise SettingsError(str(exc)) from exc
+    settings = ReconstructSettings(voxel_size, pixel_bin, kernel, operator, max_memory)
+    path = run(input, output, calibration, settings, solver, overwrite, RichProgress())
+    console.print(f"wrote volume store {path}")
+
+
+@user_errors
+def render(
+    volume: Path = typer.Argument(..., help="volume store"),
+    output: Path = typer.Option(..., "-o", "--output", help="folder for the TIFF, PNG and PLY files"),
+    threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace existing figures in the folder"),
+):
+    """Write depth (metres) and albedo maps as 32-bit TIFF and PNG, and the surface as PLY."""
+    from nlospipe.cli.display import console
+    from nlospipe.stages.render import render as run
+    from nlospipe.stages.surface import DEFAULT_THRESHOLD
+
+    files = run(volume, output, DEFAULT_THRESHOLD if threshold is None else threshold, overwrite)
+    console.print(f"wrote {len(files)} files to {output}")
+
+
+@user_errors
+def evaluate(
+    volume: Path = typer.Argument(..., help="volume store"),
+    truth: Path = typer.Option(..., "--truth", help="simulated capture or transient store with ground truth"),
+    threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
+    as_json: bool = typer.Option(False, "--json", help="print the metrics as one JSON object"),
+):
+    """Compare a volume with the ground truth: depth error (m), detection, edges, albedo."""
+    from rich.table import Table
+
+    from nlospipe.cli.display import console
+    from nlospipe.stages.evaluate import evaluate as run
+    from nlospipe.stages.surface import DEFAULT_THRESHOLD
+
+    metrics = run(volume, truth, DEFAULT_THRESHOLD if threshold is None else threshold)
+    if as_json:
+        typer.echo(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}))
+        return
+    table = Table(title=f"{volume} against {truth}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, value in metrics.items():
+        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
+    console.print(table)

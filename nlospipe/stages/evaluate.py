@@ -1,0 +1,111 @@
+"""``evaluate``: compare a reconstructed volume with the ground truth of a simulated capture.
+
+Metrics (columns are the volume grid's (y, x) columns; "occupied" columns have a true
+surface covering at least half of them, "empty" columns none at all):
+
+* depth error ``|peak depth - true depth|`` over occupied columns: mean, median, 90th
+  percentile, fraction within 5 cm and within 15 cm, and the signed mean (bias);
+* detection recall: fraction of occupied columns whose confidence reaches the threshold;
+  false positives: fraction of empty columns that reach it (and their count);
+* lateral edge error: symmetric mean distance (metres) between the boundary columns of
+  the true and the detected object masks (each boundary column to the nearest boundary
+  column of the other mask);
+* albedo error: median of ``|s a - a_true| / a_true`` over occupied, detected columns,
+  with the one global scale ``s`` that fits ``a`` to ``a_true`` best in least squares.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from nlospipe.errors import NlosError
+from nlospipe.grid import VoxelGrid
+from nlospipe.stages.surface import DEFAULT_THRESHOLD, surface_maps
+from nlospipe.stores.store import open_store
+
+EMPTY_COVERAGE = 0.0
+
+
+def _boundary(mask: np.ndarray) -> np.ndarray:
+    padded = np.pad(mask, 1, constant_values=False)
+    interior = padded[1:-1, 1:-1] & padded[:-2, 1:-1] & padded[2:, 1:-1] & padded[1:-1, :-2] & padded[1:-1, 2:]
+    return mask & ~interior
+
+
+def edge_error_m(true_mask: np.ndarray, found_mask: np.ndarray, grid: VoxelGrid) -> float:
+    """Symmetric mean boundary distance between two column masks, metres (NaN if either is empty)."""
+    a, b = _boundary(true_mask), _boundary(found_mask)
+    if not a.any() or not b.any():
+        return math.nan
+    dx, dy, _ = grid.voxel_size
+    pa = np.argwhere(a) * (dy, dx)
+    pb = np.argwhere(b) * (dy, dx)
+    dist = np.sqrt(((pa[:, None, :] - pb[None, :, :]) ** 2).sum(-1))
+    return float(0.5 * (dist.min(axis=1).mean() + dist.min(axis=0).mean()))
+
+
+def compare(volume: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray, truth_albedo: np.ndarray,
+            truth_coverage: np.ndarray, threshold: float = DEFAULT_THRESHOLD) -> dict:
+    """All metrics of the module docstring as a plain dict (NaN where undefined)."""
+    maps = surface_maps(volume, grid, threshold)
+    occupied = np.isfinite(truth_depth)
+    empty = truth_coverage <= EMPTY_COVERAGE
+    out: dict = {"threshold": threshold, "occupied_columns": int(occupied.sum()), "empty_columns": int(empty.sum())}
+    if occupied.any():
+        signed = maps.peak_depth_m[occupied] - truth_depth[occupied]
+        error = np.abs(signed)
+        out |= {"depth_mean_m": float(error.mean()), "depth_median_m": float(np.median(error)),
+                "depth_p90_m": float(np.percentile(error, 90)), "depth_bias_m": float(signed.mean()),
+                "within_5cm": float((error <= 0.05).mean()), "within_15cm": float((error <= 0.15).mean()),
+                "recall": float(maps.detected[occupied].mean())}
+        both = occupied & maps.detected
+        if both.any() and np.any(maps.albedo[both] > 0):
+            a, t = maps.albedo[both].astype(float), truth_albedo[both].astype(float)
+            scale = float(np.dot(a, t) / np.dot(a, a))
+            out |= {"albedo_scale": scale, "albedo_rel_error": float(np.median(np.abs(scale * a - t) / t))}
+        else:
+            out |= {"albedo_scale": math.nan, "albedo_rel_error": math.nan}
+        out["edge_error_m"] = edge_error_m(occupied, maps.detected, grid)
+    else:
+        for key in ("depth_mean_m", "depth_median_m", "depth_p90_m", "depth_bias_m", "within_5cm", "within_15cm",
+                    "recall", "albedo_scale", "albedo_rel_error", "edge_error_m"):
+            out[key] = math.nan
+    out["false_positive_columns"] = int((maps.detected & empty).sum())
+    out["false_positive_rate"] = float(maps.detected[empty].mean()) if empty.any() else math.nan
+    out["detected_columns"] = int(maps.detected.sum())
+    return out
+
+
+def truth_for(truth_store, grid: VoxelGrid) -> dict[str, np.ndarray]:
+    """Ground truth on ``grid``: the stored maps if their grid matches, else re-derived from the scene."""
+    depth = truth_store.array("truth/depth_m")
+    if depth.shape == grid.shape[1:] and truth_store.metadata.get("grid") == grid.to_dict():
+        return {name: truth_store.array(f"truth/{name}") for name in ("depth_m", "albedo", "coverage")}
+    settings = truth_store.settings
+    if "scene" not in settings:
+        raise NlosError(f"{str(truth_store.path)!r}: its truth grid differs from the volume's and it names no scene")
+    from nlospipe.scenes.catalog import build_scene
+    from nlospipe.scenes.truth import ground_truth
+
+    volume = truth_store.rig["volume"]
+    surfaces = build_scene(settings["scene"], volume["min_corner"], volume["max_corner"], settings.get("seed", 0))
+    return ground_truth(surfaces, grid, settings.get("seed", 0))
+
+
+def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float = DEFAULT_THRESHOLD) -> dict:
+    """Metrics of a volume store against the ``truth/`` group of a capture or transient store."""
+    volume_store = open_store(volume_path, "volume")
+    truth_store = open_store(truth_path, ("capture", "transient"))
+    if not truth_store.has("truth/depth_m"):
+        raise NlosError(f"{str(truth_path)!r} holds no ground truth (only simulated stores do)")
+    grid = VoxelGrid.from_dict(volume_store.metadata["grid"])
+    truth = truth_for(truth_store, grid)
+    metrics = compare(volume_store.array("volume"), grid, truth["depth_m"], truth["albedo"], truth["coverage"],
+                      threshold)
+    metrics["scene"] = truth_store.settings.get("scene")
+    metrics["seconds_solve"] = volume_store.metadata.get("seconds_solve")
+    metrics["seconds_model"] = volume_store.metadata.get("seconds_model")
+    return metrics

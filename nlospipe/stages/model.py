@@ -1,0 +1,211 @@
+"""The reconstruction's forward model for a rig: wall patches, transport geometry, the operator P.
+
+Wall patches
+------------
+Neighbouring valid pixels are binned into square patches of ``bin x bin`` pixels (the
+paper's Fig. 1a patches ``w``). A patch's data is the mean over its usable pixels and its
+wall point the mean of their wall points. Binning is exact to first order (the model is
+smooth across a patch) and averages noise; ``auto`` picks the largest bin whose patch is
+at most one voxel wide: across such a patch the path to a voxel changes by well under
+one time bin (a 5 cm patch changes it by at most ~2 cm of the 10 cm bin on the paper rig).
+
+Per-pixel gain
+--------------
+The camera's ``cos^4`` fall-off (:func:`nlospipe.simulator.radiometry.vignetting`) is a
+known per-pixel gain; data are divided by it before binning, so ``P`` needs no pixel
+factor.
+
+Operator
+--------
+``P`` is the :mod:`nlospipe.transport.operator` model with ``scale = K`` (the rig's
+radiometric constant, electrons m^2 per frame), so ``v`` comes out in units of albedo x
+(cosine factors) x (covered fraction of the voxel face). It is a stored CSR matrix, cached
+in an ``operator`` store keyed by the geometry hash, or procedural (matrix-free).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from nlospipe.errors import NlosError, SettingsError, StoreError
+from nlospipe.grid import VoxelGrid
+from nlospipe.progress import QUIET
+from nlospipe.rig.config import Rig
+from nlospipe.rig.geometry import laser_spot_normal, wall_map
+from nlospipe.simulator.radiometry import signal_constant, vignetting
+from nlospipe.transport.operator import (ProceduralTransport, SparseTransport, TimeBins, TransportGeometry,
+                                         build_sparse, estimate_sparse_bytes)
+
+
+@dataclass(frozen=True)
+class WallPatches:
+    """Valid pixels grouped into patches.
+
+    ``label`` (N,) patch index of each valid pixel (row-major order of the valid mask);
+    ``points``/``normals`` (B, 3) patch wall points and unit normals; ``bin_px`` patch side.
+    """
+
+    label: np.ndarray
+    points: np.ndarray
+    normals: np.ndarray
+    bin_px: int
+
+    @property
+    def count(self) -> int:
+        return int(self.points.shape[0])
+
+    def average(self, data: np.ndarray, usable: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Mean of ``data`` (N, ...) over each patch's usable pixels; returns (B, ...) and the pixel counts (B,)."""
+        usable = np.ones(data.shape[0], bool) if usable is None else usable
+        counts = np.bincount(self.label[usable], minlength=self.count).astype(np.float64)
+        flat = data[usable].reshape(int(usable.sum()), -1).astype(np.float64)
+        sums = np.zeros((self.count, flat.shape[1]))
+        np.add.at(sums, self.label[usable], flat)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            means = sums / counts[:, None]
+        means[counts == 0] = 0.0
+        return means.reshape((self.count,) + data.shape[1:]), counts
+
+
+def pixel_footprint_m(rig: Rig) -> float:
+    """Median distance between horizontally neighbouring pixels' wall points, metres."""
+    points = wall_map(rig).points
+    return float(np.median(np.linalg.norm(np.diff(points, axis=1), axis=-1)))
+
+
+def auto_bin(rig: Rig, voxel_size_m: float) -> int:
+    """Largest patch side (pixels) whose wall patch is at most one voxel wide (at least 1)."""
+    return max(1, int(np.floor(voxel_size_m / pixel_footprint_m(rig))))
+
+
+def wall_patches(rig: Rig, pixel_index: np.ndarray, wall_points: np.ndarray, wall_normals: np.ndarray,
+                 bin_px: int) -> WallPatches:
+    """Group the valid pixels (``pixel_index`` (N, 2) rows/cols, with their wall points) into patches."""
+    if bin_px < 1:
+        raise SettingsError("pixel bin must be at least 1")
+    width = rig.settings.camera.width_px
+    block = (pixel_index[:, 0] // bin_px) * ((width + bin_px - 1) // bin_px) + pixel_index[:, 1] // bin_px
+    blocks, label = np.unique(block, return_inverse=True)
+    counts = np.bincount(label).astype(float)
+    points = np.zeros((len(blocks), 3))
+    normals = np.zeros((len(blocks), 3))
+    np.add.at(points, label, wall_points)
+    np.add.at(normals, label, wall_normals)
+    points /= counts[:, None]
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    return WallPatches(label.astype(np.int64), points, normals, bin_px)
+
+
+def pixel_gain(rig: Rig, pixel_index: np.ndarray) -> np.ndarray:
+    """The known per-pixel gain (cos^4 fall-off) of the valid pixels, (N,)."""
+    return vignetting(rig)[pixel_index[:, 0], pixel_index[:, 1]]
+
+
+def valid_pixels(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row/column (N, 2), wall points (N, 3) and normals (N, 3) of the rig's valid pixels."""
+    wall = wall_map(rig)
+    rows, cols = np.nonzero(wall.valid)
+    return np.stack([rows, cols], axis=1), wall.valid_points(), wall.valid_normals()
+
+
+def transport_geometry(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray,
+                       kernel: str = "linear", active: np.ndarray | None = None) -> TransportGeometry:
+    """The :class:`TransportGeometry` of ``P`` for these patches, grid and time bins."""
+    s = rig.settings
+    time_ns = np.asarray(time_ns, float)
+    step = float(np.median(np.diff(time_ns)))
+    if not np.allclose(np.diff(time_ns), step, rtol=1e-6, atol=1e-9):
+        raise SettingsError("time bins must be evenly spaced")
+    return TransportGeometry(
+        wall_points=patches.points, wall_normals=patches.normals,
+        camera_position=np.asarray(s.camera.position, float), laser_origin=np.asarray(s.laser.origin, float),
+        laser_spot=np.asarray(s.laser.spot, float), laser_normal=laser_spot_normal(rig),
+        grid=grid, bins=TimeBins(float(time_ns[0]), step, len(time_ns)), active=active, kernel=kernel,
+        pulse_fwhm_ns=s.laser.pulse_fwhm_ns if kernel == "gaussian" else None, scale=signal_constant(rig))
+
+
+def column_norms(op, probes: int = 16, seed: int = 0) -> np.ndarray:
+    """``||P e_j||`` for every voxel ``j`` (volume shape): exact for the sparse matrix,
+    a Hutchinson estimate ``sqrt(mean_z z * P^T P z)`` with Rademacher probes otherwise."""
+    if isinstance(op, SparseTransport):
+        m = op.matrix
+        return np.sqrt(np.bincount(m.indices, m.data.astype(np.float64) ** 2, m.shape[1])).reshape(op.ishape)
+    rng = np.random.default_rng(seed)
+    total = np.zeros(op.ishape)
+    for _ in range(probes):
+        z = rng.choice(np.array([-1.0, 1.0], np.float32), size=op.ishape)
+        total += z * op.adjoint(op.forward(z))
+    return np.sqrt(np.maximum(total / probes, 0.0))
+
+
+def _load_cached(path: Path, geom: TransportGeometry):
+    from nlospipe.stores.store import open_store
+
+    store = open_store(path, "operator")
+    if store.metadata.get("geometry_hash") != geom.geometry_hash():
+        return None
+    import scipy.sparse as sp
+
+    matrix = sp.csr_matrix((store.array("data"), store.array("indices"), store.array("indptr")),
+                           shape=(geom.n_pixels * geom.n_bins, geom.grid.size))
+    return SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape)
+
+
+def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Path | None = None,
+                   max_memory_gb: float = 8.0, progress=QUIET):
+    """``P`` as a linear operator: ``form`` is ``"sparse"`` (cached CSR) or ``"procedural"``.
+
+    The sparse form first estimates its memory; above ``max_memory_gb`` it refuses with
+    an error that suggests the procedural form or a coarser grid. With ``cache_dir`` the
+    matrix is stored as ``P-<hash>.zarr`` there and reused while the geometry hash matches.
+    Returns ``(operator, info)`` with ``info`` a dict for the volume store's record.
+    """
+    info = {"form": form, "geometry_hash": geom.geometry_hash(), "kernel": geom.kernel,
+            "patches": geom.n_pixels, "bins": geom.n_bins, "voxels": geom.grid.size,
+            "active_voxels": int(geom.active_mask().sum())}
+    if form == "procedural":
+        return ProceduralTransport(geom), info | {"reused": False}
+    if form != "sparse":
+        raise SettingsError(f"operator form must be 'sparse' or 'procedural', got {form!r}")
+    estimate = estimate_sparse_bytes(geom)
+    info["estimated_bytes"] = int(estimate)
+    # the solver keeps the matrix and its transpose
+    need_gb = 2 * estimate / 1e9
+    progress.note(f"operator P: {geom.n_pixels} patches x {geom.n_bins} bins x {info['active_voxels']} voxels, "
+                  f"estimated {estimate / 1e9:.2f} GB (x2 with its transpose)")
+    if need_gb > max_memory_gb:
+        raise NlosError(f"the sparse operator needs about {need_gb:.1f} GB, above --max-memory {max_memory_gb:g} GB; "
+                        f"use --operator procedural (matrix-free, slower) or a coarser grid (--voxel-size) "
+                        f"or larger wall patches (--pixel-bin)")
+    cache = None if cache_dir is None else Path(cache_dir) / f"P-{geom.geometry_hash()[:16]}.zarr"
+    if cache is not None and cache.exists():
+        try:
+            op = _load_cached(cache, geom)
+        except StoreError:
+            op = None
+        if op is not None:
+            progress.note(f"reusing cached operator {cache}")
+            return op, info | {"reused": True, "cache": str(cache), "nnz": int(op.matrix.nnz)}
+    with progress.task("building P", total=geom.n_pixels) as advance:
+        last = [0]
+
+        def report(done, total):
+            advance(done - last[0])
+            last[0] = done
+
+        matrix = build_sparse(geom, progress=report)
+    op = SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape)
+    if cache is not None:
+        from nlospipe.stores.store import create_store
+
+        with create_store(cache, "operator", rig=None, settings={"kernel": geom.kernel},
+                          metadata={"geometry_hash": geom.geometry_hash(), "shape": list(matrix.shape),
+                                    "grid": geom.grid.to_dict(), "oshape": list(geom.oshape)},
+                          overwrite=True) as out:
+            out.put("data", matrix.data)
+            out.put("indices", matrix.indices)
+            out.put("indptr", matrix.indptr.astype(np.int64))
+    return op, info | {"reused": False, "cache": str(cache) if cache else None, "nnz": int(matrix.nnz)}

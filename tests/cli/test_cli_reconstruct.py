@@ -1,0 +1,149 @@
+"""reconstruct, render and evaluate end to end on the small rig, with the error for each bad input."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from nlospipe.cli import app
+from nlospipe.stores.store import open_store
+
+ROOT = Path(__file__).resolve().parents[2]
+SMALL = str(ROOT / "calib" / "rigs" / "small.toml")
+PAPER = str(ROOT / "calib" / "rigs" / "paper.toml")
+FAST = ["--max-iter", "15", "--irl1-rounds", "2"]
+
+runner = CliRunner()
+
+
+def run(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    return result.exit_code, re.sub(r"\s+", " ", result.output)
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("recon")
+    paths = {"transient": folder / "transient.zarr", "capture": folder / "capture.zarr",
+             "calib": folder / "calib.zarr", "paper_calib": folder / "paper-calib.zarr"}
+    assert run("simulate", "transient", "--rig", SMALL, "--scene", "letters", "-o", paths["transient"])[0] == 0
+    assert run("simulate", "capture", "--rig", SMALL, "--scene", "letters", "--frames", "4", "-o", paths["capture"])[0] == 0
+    assert run("simulate", "correlation", "--rig", SMALL, "-o", paths["calib"])[0] == 0
+    assert run("simulate", "correlation", "--rig", PAPER, "-o", paths["paper_calib"])[0] == 0
+    return folder, paths
+
+
+def test_reconstruct_render_evaluate_from_a_transient(stores):
+    folder, paths = stores
+    volume = folder / "volume-t.zarr"
+    code, out = run("reconstruct", paths["transient"], "-o", volume, *FAST)
+    assert code == 0, out
+    store = open_store(volume, "volume", verify=True)
+    assert store.array("volume").shape == (10, 8, 8)
+    assert store.record["inputs"][0]["id"] == open_store(paths["transient"]).id
+    assert len(store.array("objective")) == len(store.array("seconds")) > 0
+    figures = folder / "figures-t"
+    code, out = run("render", volume, "-o", figures)
+    assert code == 0, out
+    for name in ("depth_peak.tif", "depth_expected.tif", "albedo.tif", "depth_peak.png", "albedo.png", "surface.ply"):
+        assert (figures / name).stat().st_size > 0
+    import tifffile
+
+    depth = tifffile.imread(figures / "depth_peak.tif")
+    assert depth.dtype == np.float32 and depth.shape == (8, 8)
+    code, out = run("evaluate", volume, "--truth", paths["transient"], "--json")
+    assert code == 0, out
+    metrics = json.loads(out)
+    for key in ("depth_median_m", "depth_p90_m", "within_5cm", "within_15cm", "recall", "false_positive_rate",
+                "edge_error_m", "albedo_rel_error"):
+        assert key in metrics
+    # noise-free data on the small rig: the letters' columns come out at the right depth
+    assert metrics["depth_median_m"] <= 0.1
+
+
+def test_reconstruct_a_capture_with_its_calibration(stores):
+    folder, paths = stores
+    volume = folder / "volume-c.zarr"
+    code, out = run("reconstruct", paths["capture"], "--calibration", paths["calib"], "-o", volume, *FAST)
+    assert code == 0, out
+    store = open_store(volume, "volume")
+    assert [ref["kind"] for ref in store.record["inputs"]] == ["capture", "calibration"]
+    assert np.all(np.isfinite(store.array("volume")))
+
+
+def test_procedural_operator_gives_the_same_volume_as_the_sparse_one(stores):
+    folder, paths = stores
+    a, b = folder / "v-sparse.zarr", folder / "v-proc.zarr"
+    assert run("reconstruct", paths["transient"], "-o", a, "--max-iter", "5", "--irl1-rounds", "1")[0] == 0
+    assert run("reconstruct", paths["transient"], "-o", b, "--operator", "procedural", "--max-iter", "5",
+               "--irl1-rounds", "1")[0] == 0
+    va, vb = open_store(a).array("volume"), open_store(b).array("volume")
+    # the two operators agree to float32 rounding; the column norms differ (exact vs Hutchinson estimate)
+    assert np.corrcoef(va.ravel(), vb.ravel())[0, 1] > 0.95
+
+
+def test_a_capture_without_calibration_is_refused(stores):
+    folder, paths = stores
+    code, out = run("reconstruct", paths["capture"], "-o", folder / "x.zarr")
+    assert code == 1 and "--calibration" in out
+    assert not (folder / "x.zarr").exists()
+
+
+def test_a_transient_with_a_calibration_is_refused(stores):
+    folder, paths = stores
+    code, out = run("reconstruct", paths["transient"], "--calibration", paths["calib"], "-o", folder / "x.zarr")
+    assert code == 1 and "pre-factored" in out
+
+
+def test_wrong_store_kind_is_named(stores):
+    folder, paths = stores
+    code, out = run("reconstruct", paths["calib"], "-o", folder / "x.zarr")
+    assert code == 1 and "'calibration' store" in out
+    code, out = run("render", paths["capture"], "-o", folder / "f")
+    assert code == 1 and "'capture' store" in out and "'volume'" in out
+
+
+def test_a_calibration_of_another_rig_is_refused(stores):
+    folder, paths = stores
+    code, out = run("reconstruct", paths["capture"], "--calibration", paths["paper_calib"], "-o", folder / "x.zarr")
+    assert code == 1 and "mismatched rig" in out
+
+
+def test_memory_limit_suggests_the_procedural_operator(stores):
+    folder, paths = stores
+    code, out = run("reconstruct", paths["transient"], "-o", folder / "x.zarr", "--max-memory", "0.0001")
+    assert code == 1 and "procedural" in out and "GB" in out
+
+
+def test_existing_outputs_are_kept(stores):
+    folder, paths = stores
+    volume = folder / "volume-keep.zarr"
+    assert run("reconstruct", paths["transient"], "-o", volume, "--max-iter", "3", "--irl1-rounds", "1")[0] == 0
+    before = open_store(volume).id
+    code, out = run("reconstruct", paths["transient"], "-o", volume)
+    assert code == 1 and "already exists" in out
+    assert open_store(volume).id == before
+    figures = folder / "figures-keep"
+    assert run("render", volume, "-o", figures)[0] == 0
+    code, out = run("render", volume, "-o", figures)
+    assert code == 1 and "--overwrite" in out
+
+
+def test_bad_options_are_named(stores):
+    folder, paths = stores
+    for args, words in ((("--kernel", "cubic"), "--kernel"), (("--operator", "dense"), "--operator"),
+                        (("--voxel-size", "5"), "--voxel-size"), (("--variant", "fast"), "variant")):
+        code, out = run("reconstruct", paths["transient"], "-o", folder / "x.zarr", *args)
+        assert code == 1 and words in out, out
+
+
+def test_evaluate_needs_ground_truth(stores):
+    folder, paths = stores
+    volume = folder / "volume-t.zarr"
+    code, out = run("evaluate", volume, "--truth", paths["calib"])
+    assert code == 1 and "'calibration' store" in out
