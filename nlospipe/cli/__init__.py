@@ -9,6 +9,7 @@ from __future__ import annotations
 import typer
 
 from nlospipe import __version__
+from nlospipe.cli import bench as _bench
 from nlospipe.cli import info as _info
 from nlospipe.cli import reconstruct as _reconstruct
 from nlospipe.cli import simulate as _simulate
@@ -26,6 +27,7 @@ app.command("reconstruct")(_reconstruct.reconstruct)
 app.command("render")(_reconstruct.render)
 app.command("evaluate")(_reconstruct.evaluate)
 app.command("info")(_info.info)
+app.command("bench")(_bench.bench)
 
 
 def _version(value: bool):

@@ -24,6 +24,7 @@ def reconstruct(
     kernel: str = typer.Option("linear", "--kernel", help="time kernel of P: linear (2 bins) or gaussian (pulse)"),
     operator: str = typer.Option("sparse", "--operator", help="sparse (cached CSR matrix) or procedural (matrix-free)"),
     max_memory: float = typer.Option(8.0, "--max-memory", help="refuse a sparse P above this many GB"),
+    whiten: float = typer.Option(3e-2, "--whiten", help="relative regularisation of the whitened C (capture input; 0: off)"),
     tv_weight: float = typer.Option(None, "--tv", help="lambda of the TV prior, relative to ||A^T b||_inf"),
     l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf"),
     heightfield: bool = typer.Option(True, "--heightfield/--no-heightfield", help="the omega height-field prior"),
@@ -56,7 +57,9 @@ def reconstruct(
                          variant=variant, **changes)
     except ValueError as exc:
         raise SettingsError(str(exc)) from exc
-    settings = ReconstructSettings(voxel_size, pixel_bin, kernel, operator, max_memory)
+    if whiten < 0:
+        raise SettingsError("--whiten must be >= 0")
+    settings = ReconstructSettings(voxel_size, pixel_bin, kernel, operator, max_memory, whiten)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress())
     console.print(f"wrote volume store {path}")
 

@@ -69,8 +69,8 @@ class ADMMSettings:
     rho: float = 0.03
     irl1_rounds: int = 3
     irl1_eps: float = 0.1
-    max_iter: int = 100
-    cg_iterations: int = 10
+    max_iter: int = 30
+    cg_iterations: int = 5
     cg_tol: float = 1e-4
     eps_abs: float = 1e-4
     eps_rel: float = 1e-3

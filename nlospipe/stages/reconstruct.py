@@ -29,13 +29,15 @@ from nlospipe.stores.store import Store, check_output_path, create_store, open_s
 class ReconstructSettings:
     """Model settings: ``voxel_size_m`` (None: the rig's), ``pixel_bin`` (0: auto), ``kernel``
     (``linear`` or ``gaussian`` time kernel), ``operator`` form (``sparse``/``procedural``),
-    ``max_memory_gb`` for the sparse matrix."""
+    ``max_memory_gb`` for the sparse matrix; ``whiten`` the relative regularisation ``r`` of the
+    whitened joint data term (0: plain ``||C P v - h||``), see :func:`whitening`."""
 
     voxel_size_m: float | None = None
     pixel_bin: int = 0
     kernel: str = "linear"
     operator: str = "sparse"
     max_memory_gb: float = 8.0
+    whiten: float = 3e-2
 
 
 class CorrelationLinop(Linop):
@@ -52,6 +54,24 @@ class CorrelationLinop(Linop):
 
     def _adjoint(self, y):
         return y @ self.c
+
+
+def whitening(correlation: np.ndarray, relative: float) -> tuple[np.ndarray, np.ndarray]:
+    """The whitened correlation ``W C`` and the map ``W`` for ``min ||W (C P v - h)||^2``.
+
+    With ``C = U S V^T`` and ``delta = (r s_max)^2``, ``W = (S^2 + delta)^(-1/2) U^T`` gives
+    ``W C = S (S^2 + delta)^(-1/2) V^T``: singular values ``s / sqrt(s^2 + delta)``, close to 1
+    above ``r s_max`` and falling off below it. The measured C has condition number ~6e4; the
+    plain joint term leaves CG and ADMM crawling along its small singular directions, the
+    whitened one is as well conditioned as the pre-factored ``||P v - i||`` on C's row space
+    while still fitting the raw measurements (a Tikhonov-regularised pre-conditioner, not a
+    separate i-step). Returns ``(W C, W)`` of shapes (r, T) and (r, M), r = rank of C.
+    """
+    u, s, vt = np.linalg.svd(np.asarray(correlation, np.float64), full_matrices=False)
+    keep = s > s[0] * 1e-12
+    u, s, vt = u[:, keep], s[keep], vt[keep]
+    w = 1.0 / np.sqrt(s**2 + (relative * s[0]) ** 2)
+    return (s * w)[:, None] * vt, w[:, None] * u.T
 
 
 @dataclass
@@ -138,6 +158,10 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     weights = (counts > 0).astype(np.float32)
     data_op: Linop = p_op
     if correlation is not None:
+        if settings.whiten > 0:
+            correlation, w = whitening(correlation, settings.whiten)
+            data = data @ w.T
+            info["whitened_rank"] = int(correlation.shape[0])
         data_op = Compose([CorrelationLinop(correlation, patches.count), p_op])
     if not weights.all():
         from nlospipe.solvers.linop import Multiply

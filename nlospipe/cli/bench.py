@@ -1,0 +1,62 @@
+"""``nlospipe bench``: measured speed against error on the simulated rig."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from nlospipe.cli.common import user_errors
+
+
+@user_errors
+def bench(
+    workload: str = typer.Argument("small", help="small (seconds), paper (165x120 px, 5 cm voxels) or fine (2.5 cm)"),
+    output: Path = typer.Option(Path("run/bench"), "-o", "--output", help="folder for the simulated stores and results"),
+    configs: str = typer.Option("full,fast,fbp", "--configs", help="comma-separated: full, fast (preset), fbp (baseline)"),
+    scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
+    scaling: bool = typer.Option(False, "--scaling", help="also time P against pixels, voxels and time bins"),
+):
+    """Run a workload and print wall time (s), peak memory (MB), operator size and accuracy per configuration."""
+    from rich.table import Table
+
+    from rich.console import Console
+
+    from nlospipe.cli.display import RichProgress
+    from nlospipe.errors import SettingsError
+    from nlospipe.stages.bench import CONFIGS, run_bench, save
+
+    chosen = tuple(c.strip() for c in configs.split(",") if c.strip())
+    unknown = [c for c in chosen if c not in CONFIGS]
+    if unknown or not chosen:
+        raise SettingsError(f"--configs: unknown {unknown}; choose from {', '.join(CONFIGS)}")
+    scene_list = tuple(s.strip() for s in scenes.split(",")) if scenes else None
+    console = Console(stderr=False, width=160, highlight=False)
+    result = run_bench(workload, output, chosen, scene_list, scaling, RichProgress())
+    json_path = output / workload / "bench.json"
+    png_path = output / workload / "bench.png"
+    save(result, json_path, png_path)
+    table = Table(title=f"nlospipe bench {workload} on {result.machine}")
+    for column in ("scene", "config", "model s", "solve s", "peak MB", "P MB", "median m", "p90 m", "<=15 cm",
+                   "recall", "false pos", "albedo err"):
+        table.add_column(column, justify="right")
+    for row in result.rows:
+        m = row["metrics"]
+        fmt = lambda v, spec: "-" if v is None or v != v else format(v, spec)  # noqa: E731
+        table.add_row(row["scene"], row["config"], fmt(row["seconds_model"], ".1f"), fmt(row["seconds_solve"], ".1f"),
+                      fmt(row["peak_rss_mb"], ".0f"), fmt(row["operator_mb"], ".0f"), fmt(m.get("depth_median_m"), ".3f"),
+                      fmt(m.get("depth_p90_m"), ".3f"), fmt(m.get("within_15cm"), ".2f"), fmt(m.get("recall"), ".2f"),
+                      fmt(m.get("false_positive_rate"), ".2f"), fmt(m.get("albedo_rel_error"), ".3f"))
+    console.print(table)
+    bw = result.bandwidth
+    console.print(f"memory bandwidth: copy {bw['copy_gb_s']:.1f} GB/s; P forward {bw['forward_gb_s']:.1f} GB/s "
+                  f"({bw['forward_ratio']:.0%} of copy), adjoint {bw['adjoint_gb_s']:.1f} GB/s ({bw['adjoint_ratio']:.0%})")
+    if result.scaling:
+        scale = Table(title="cost of P against problem size")
+        for column in ("axis", "patches", "voxels", "bins", "nnz", "MB", "build s", "forward s", "adjoint s"):
+            scale.add_column(column, justify="right")
+        for r in result.scaling:
+            scale.add_row(r["axis"], str(r["patches"]), str(r["voxels"]), str(r["time_bins"]), str(r["nnz"]),
+                          f"{r['matrix_mb']:.0f}", f"{r['build_s']:.2f}", f"{r['forward_s']:.3f}", f"{r['adjoint_s']:.3f}")
+        console.print(scale)
+    console.print(f"wrote {json_path} and {png_path}")
