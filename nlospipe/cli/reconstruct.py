@@ -24,6 +24,8 @@ def reconstruct(
     kernel: str = typer.Option("linear", "--kernel", help="time kernel of P: linear (2 bins) or gaussian (pulse)"),
     operator: str = typer.Option("sparse", "--operator", help="sparse (cached CSR matrix) or procedural (matrix-free)"),
     max_memory: float = typer.Option(8.0, "--max-memory", help="refuse a sparse P above this many GB"),
+    crop_time: bool = typer.Option(False, "--crop-time/--full-window", help="drop time bins no path reaches (exact; measured: no faster, see docs/benchmarks.md)"),
+    prune: float = typer.Option(1e-3, "--prune", help="drop voxels whose strongest g is below this fraction of the maximum"),
     whiten: float = typer.Option(3e-2, "--whiten", help="relative regularisation of the whitened C (capture input; 0: off)"),
     tv_weight: float = typer.Option(None, "--tv", help="lambda of the TV prior, relative to ||A^T b||_inf"),
     l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf"),
@@ -31,7 +33,7 @@ def reconstruct(
     nonnegative: bool = typer.Option(True, "--nonnegative/--signed", help="constrain v >= 0"),
     rounds: int = typer.Option(3, "--irl1-rounds", help="IRL1 re-weighting rounds (paper: 3)"),
     max_iter: int = typer.Option(None, "--max-iter", help="ADMM iterations per IRL1 round at most"),
-    variant: str = typer.Option("linearized", "--variant", help="linearized (paper Alg. 1) or exact ADMM v-step"),
+    variant: str = typer.Option("exact", "--variant", help="exact (standard ADMM v-step, default) or linearized (paper Alg. 1)"),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Reconstruct the hidden volume (albedo x coverage per voxel) with ADMM + IRL1 (paper Alg. 1)."""
@@ -59,7 +61,9 @@ def reconstruct(
         raise SettingsError(str(exc)) from exc
     if whiten < 0:
         raise SettingsError("--whiten must be >= 0")
-    settings = ReconstructSettings(voxel_size, pixel_bin, kernel, operator, max_memory, whiten)
+    if not 0 <= prune < 1:
+        raise SettingsError("--prune must be in [0, 1)")
+    settings = ReconstructSettings(voxel_size, pixel_bin, kernel, operator, max_memory, whiten, crop_time, prune)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress())
     console.print(f"wrote volume store {path}")
 

@@ -160,8 +160,10 @@ class HeightFieldADMM:
     """
 
     def __init__(self, data_op: Linop, data: np.ndarray, weights: np.ndarray, tv: float, l1: float,
-                 settings: ADMMSettings, k_norm_squared: float, v0: np.ndarray | None = None):
+                 settings: ADMMSettings, k_norm_squared: float, v0: np.ndarray | None = None,
+                 support: np.ndarray | None = None):
         self.A, self.b = data_op, data.astype(np.float32)
+        self.support = None if support is None else support.astype(np.float32)
         self.settings = settings
         shape = data_op.ishape
         self.D = GradientXY(shape, np.float32)
@@ -218,6 +220,8 @@ class HeightFieldADMM:
         else:
             rhs = self.atb + self.rho * self.K.adjoint(self.j - self.u)
         self.v, info = conjugate_gradient(self.system, rhs, x0=self.v, tol=s.cg_tol, max_iter=s.cg_iterations)
+        if self.support is not None:
+            self.v *= self.support  # voxels no data sees stay empty
         kv = self.K.forward(self.v)
         j_prev = self.j
         self.j = self._prox_g(kv + self.u)
@@ -269,15 +273,18 @@ def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSe
     k_norm_squared = operator_norm_squared(Vstack([GradientXY(shape, np.float32), Identity(shape), Identity(shape)]),
                                            iterations=50, tol=1e-5, rng=rng_seed) * 1.01
     base = np.ones(shape, np.float32)
+    support = None
     if column_norms is not None:
         norms = np.asarray(column_norms, np.float64).reshape(shape)
         if norms.max() > 0:
             base = (norms / norms.max()).astype(np.float32)
+            support = norms > 0
+            base[~support] = 1.0
     weights = base.copy()
     v = None
     for round_index in range(settings.irl1_rounds):
         solver = HeightFieldADMM(op, data, weights, settings.tv_weight * scale, settings.l1_weight * scale,
-                                 settings, k_norm_squared, v0=v)
+                                 settings, k_norm_squared, v0=v, support=support)
         while not solver.done():
             start = time.perf_counter()
             cg_iterations = solver.step()

@@ -111,6 +111,67 @@ def valid_pixels(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.stack([rows, cols], axis=1), wall.valid_points(), wall.valid_normals()
 
 
+@dataclass(frozen=True)
+class Support:
+    """What the scene's geometry can reach: the time bins ``bins`` (slice) any (patch, voxel)
+    path lands in (one bin of margin each side), and the voxels ``active`` whose strongest
+    geometry weight reaches ``prune`` times the grid's strongest (None: all)."""
+
+    bins: slice
+    active: np.ndarray | None
+    pruned_voxels: int
+
+
+def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray, crop_time: bool = True,
+            prune: float = 0.0, margin_ns: float = 0.0, pairs_per_chunk: int = 1 << 22) -> Support:
+    """Time bins and voxels that can contribute (paper Eqs. 6 and 9 over every pair, in chunks).
+
+    Pruning by ``g`` removes voxels behind the wall or seen only at grazing angles; cropping
+    removes bins before the earliest and after the latest arrival, plus ``margin_ns`` and one
+    bin each side (the time kernel's reach). Cropping leaves the model exact: a cropped bin
+    receives nothing from any voxel.
+    """
+    s = rig.settings
+    x = grid.centres().reshape(-1, 3)
+    spot, origin, camera = (np.asarray(v, float) for v in (s.laser.spot, s.laser.origin, s.camera.position))
+    n_l = laser_spot_normal(rig)
+    to_spot = x - spot
+    d1 = np.linalg.norm(to_spot, axis=1)
+    cos_l = np.maximum(to_spot @ n_l / d1, 0.0)
+    fixed = np.linalg.norm(origin - spot) + np.linalg.norm(patches.points - camera, axis=1)  # (B,)
+    t_min, t_max = np.inf, -np.inf
+    g_max = np.zeros(len(x))
+    chunk = max(1, pairs_per_chunk // len(x))
+    for b0 in range(0, patches.count, chunk):
+        w = patches.points[b0:b0 + chunk]
+        offset = x[None, :, :] - w[:, None, :]
+        d2 = np.linalg.norm(offset, axis=2)
+        path = fixed[b0:b0 + chunk, None] + d1[None, :] + d2
+        cos_w = np.maximum(np.einsum("bmk,bk->bm", offset, patches.normals[b0:b0 + chunk]) / d2, 0.0)
+        g = cos_l[None, :] * cos_w / (d1[None, :] ** 2 * d2**2)
+        reach = g > 0
+        if reach.any():
+            t_min = min(t_min, float(path[reach].min()))
+            t_max = max(t_max, float(path[reach].max()))
+        g_max = np.maximum(g_max, g.max(axis=0))
+    from nlospipe.grid import C_LIGHT_M_PER_NS
+
+    time_ns = np.asarray(time_ns, float)
+    bins = slice(0, len(time_ns))
+    if crop_time and np.isfinite(t_min):
+        step = float(time_ns[1] - time_ns[0])
+        first = int(np.searchsorted(time_ns, t_min / C_LIGHT_M_PER_NS - step - margin_ns)) - 1
+        last = int(np.searchsorted(time_ns, t_max / C_LIGHT_M_PER_NS + step + margin_ns)) + 1
+        bins = slice(max(0, first), min(len(time_ns), last))
+    active = None
+    pruned = 0
+    if prune > 0 and g_max.max() > 0:
+        keep = g_max >= prune * g_max.max()
+        pruned = int((~keep).sum())
+        active = keep.reshape(grid.shape) if pruned else None
+    return Support(bins, active, pruned)
+
+
 def transport_geometry(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray,
                        kernel: str = "linear", active: np.ndarray | None = None) -> TransportGeometry:
     """The :class:`TransportGeometry` of ``P`` for these patches, grid and time bins."""
@@ -138,7 +199,9 @@ def column_norms(op, probes: int = 16, seed: int = 0) -> np.ndarray:
     for _ in range(probes):
         z = rng.choice(np.array([-1.0, 1.0], np.float32), size=op.ishape)
         total += z * op.adjoint(op.forward(z))
-    return np.sqrt(np.maximum(total / probes, 0.0))
+    estimate = np.sqrt(np.maximum(total / probes, 0.0))
+    # a noisy estimate can reach 0 where the true norm is not: keep every voxel in the support
+    return np.maximum(estimate, 1e-3 * estimate.max())
 
 
 def _load_cached(path: Path, geom: TransportGeometry):

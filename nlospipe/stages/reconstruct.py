@@ -30,7 +30,9 @@ class ReconstructSettings:
     """Model settings: ``voxel_size_m`` (None: the rig's), ``pixel_bin`` (0: auto), ``kernel``
     (``linear`` or ``gaussian`` time kernel), ``operator`` form (``sparse``/``procedural``),
     ``max_memory_gb`` for the sparse matrix; ``whiten`` the relative regularisation ``r`` of the
-    whitened joint data term (0: plain ``||C P v - h||``), see :func:`whitening`."""
+    whitened joint data term (0: plain ``||C P v - h||``), see :func:`whitening`; ``crop_time``
+    drops the time bins no path reaches and ``prune`` the voxels whose strongest geometry weight
+    is below that fraction of the grid's strongest (:func:`nlospipe.stages.model.support`)."""
 
     voxel_size_m: float | None = None
     pixel_bin: int = 0
@@ -38,6 +40,8 @@ class ReconstructSettings:
     operator: str = "sparse"
     max_memory_gb: float = 8.0
     whiten: float = 3e-2
+    crop_time: bool = False
+    prune: float = 1e-3
 
 
 class CorrelationLinop(Linop):
@@ -150,7 +154,16 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     values = values / model.pixel_gain(rig, pixel_index)[:, None]
     patches = model.wall_patches(rig, pixel_index, points, normals, pixel_bin)
     data, counts = patches.average(np.where(finite[:, None], values, 0.0), finite)
-    geom = model.transport_geometry(rig, patches, grid, time_ns, settings.kernel)
+    margin = 3.0 * rig.settings.laser.pulse_fwhm_ns / 2.3548 if settings.kernel == "gaussian" else 0.0
+    reach = model.support(rig, patches, grid, time_ns, settings.crop_time, settings.prune, margin)
+    info["time_bins"] = [int(reach.bins.start), int(reach.bins.stop)]
+    info["pruned_voxels"] = reach.pruned_voxels
+    time_ns = np.asarray(time_ns)[reach.bins]
+    if correlation is not None:
+        correlation = correlation[:, reach.bins]
+    else:
+        data = data[:, reach.bins]
+    geom = model.transport_geometry(rig, patches, grid, time_ns, settings.kernel, reach.active)
     cache = Path(input_path).resolve().parent / "operators" if settings.operator == "sparse" else None
     p_op, op_info = model.build_operator(geom, settings.operator, cache, settings.max_memory_gb, progress)
     info["operator"] = op_info

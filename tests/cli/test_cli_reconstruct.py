@@ -29,9 +29,10 @@ def run(*args):
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory):
     folder = tmp_path_factory.mktemp("recon")
-    paths = {"transient": folder / "transient.zarr", "capture": folder / "capture.zarr",
+    paths = {"transient": folder / "transient.zarr", "tilted": folder / "tilted.zarr", "capture": folder / "capture.zarr",
              "calib": folder / "calib.zarr", "paper_calib": folder / "paper-calib.zarr"}
     assert run("simulate", "transient", "--rig", SMALL, "--scene", "letters", "-o", paths["transient"])[0] == 0
+    assert run("simulate", "transient", "--rig", SMALL, "--scene", "tilted", "-o", paths["tilted"])[0] == 0
     assert run("simulate", "capture", "--rig", SMALL, "--scene", "letters", "--frames", "4", "-o", paths["capture"])[0] == 0
     assert run("simulate", "correlation", "--rig", SMALL, "-o", paths["calib"])[0] == 0
     assert run("simulate", "correlation", "--rig", PAPER, "-o", paths["paper_calib"])[0] == 0
@@ -62,8 +63,18 @@ def test_reconstruct_render_evaluate_from_a_transient(stores):
     for key in ("depth_median_m", "depth_p90_m", "within_5cm", "within_15cm", "recall", "false_positive_rate",
                 "edge_error_m", "albedo_rel_error"):
         assert key in metrics
-    # noise-free data on the small rig: the letters' columns come out at the right depth
-    assert metrics["depth_median_m"] <= 0.1
+
+
+
+def test_a_tilted_board_comes_out_at_the_right_depth(stores):
+    """Noise-free data on the small rig (10 cm voxels): the board's columns within one voxel."""
+    folder, paths = stores
+    volume = folder / "volume-tilted.zarr"
+    assert run("reconstruct", paths["tilted"], "-o", volume)[0] == 0
+    code, out = run("evaluate", volume, "--truth", paths["tilted"], "--json")
+    metrics = json.loads(out)
+    assert metrics["depth_median_m"] <= 0.05
+    assert metrics["within_15cm"] >= 0.9
 
 
 def test_reconstruct_a_capture_with_its_calibration(stores):
@@ -79,12 +90,12 @@ def test_reconstruct_a_capture_with_its_calibration(stores):
 def test_procedural_operator_gives_the_same_volume_as_the_sparse_one(stores):
     folder, paths = stores
     a, b = folder / "v-sparse.zarr", folder / "v-proc.zarr"
-    assert run("reconstruct", paths["transient"], "-o", a, "--max-iter", "5", "--irl1-rounds", "1")[0] == 0
-    assert run("reconstruct", paths["transient"], "-o", b, "--operator", "procedural", "--max-iter", "5",
-               "--irl1-rounds", "1")[0] == 0
+    # --l1 0: the L1 weights (exact column norms vs a Hutchinson estimate) play no part
+    common = ("--max-iter", "5", "--irl1-rounds", "1", "--l1", "0")
+    assert run("reconstruct", paths["transient"], "-o", a, *common)[0] == 0
+    assert run("reconstruct", paths["transient"], "-o", b, "--operator", "procedural", *common)[0] == 0
     va, vb = open_store(a).array("volume"), open_store(b).array("volume")
-    # the two operators agree to float32 rounding; the column norms differ (exact vs Hutchinson estimate)
-    assert np.corrcoef(va.ravel(), vb.ravel())[0, 1] > 0.95
+    np.testing.assert_allclose(vb, va, atol=1e-4 * np.abs(va).max())
 
 
 def test_a_capture_without_calibration_is_refused(stores):

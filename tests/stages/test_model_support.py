@@ -1,0 +1,47 @@
+"""Model only what the scene needs: cropped time bins and pruned voxels leave P exact where it matters."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from nlospipe.rig.config import load_rig
+from nlospipe.rig.geometry import volume_grid
+from nlospipe.stages import model
+from nlospipe.transport.operator import SparseTransport
+
+SMALL = Path(__file__).resolve().parents[2] / "calib" / "rigs" / "small.toml"
+
+
+def _setup():
+    rig = load_rig(SMALL)
+    grid = volume_grid(rig)
+    index, points, normals = model.valid_pixels(rig)
+    patches = model.wall_patches(rig, index, points, normals, 2)
+    return rig, grid, patches, rig.settings.pmd.time_ns
+
+
+def test_cropping_keeps_every_nonzero_of_p():
+    rig, grid, patches, time_ns = _setup()
+    reach = model.support(rig, patches, grid, time_ns, crop_time=True)
+    assert 0 < reach.bins.stop - reach.bins.start < len(time_ns)
+    full = SparseTransport(model.transport_geometry(rig, patches, grid, time_ns))
+    cropped = SparseTransport(model.transport_geometry(rig, patches, grid, time_ns[reach.bins]))
+    v = np.random.default_rng(0).random(grid.shape).astype(np.float32)
+    out_full = full.forward(v)
+    # nothing falls outside the cropped window, and inside it the two operators agree
+    assert np.abs(out_full[:, : reach.bins.start]).max(initial=0) == 0
+    assert np.abs(out_full[:, reach.bins.stop:]).max(initial=0) == 0
+    np.testing.assert_allclose(cropped.forward(v), out_full[:, reach.bins], rtol=1e-5, atol=1e-6 * out_full.max())
+
+
+def test_pruning_drops_only_weak_voxels():
+    rig, grid, patches, time_ns = _setup()
+    none = model.support(rig, patches, grid, time_ns, prune=0.0)
+    assert none.active is None and none.pruned_voxels == 0
+    strict = model.support(rig, patches, grid, time_ns, prune=0.9)
+    assert strict.pruned_voxels > 0 and strict.active is not None
+    norms = model.column_norms(SparseTransport(model.transport_geometry(rig, patches, grid, time_ns)))
+    # the pruned voxels are the weakly seen ones
+    assert norms[~strict.active].max() < norms[strict.active].max()
