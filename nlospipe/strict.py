@@ -118,3 +118,27 @@ def to_plain(obj) -> Any:
     if isinstance(obj, (list, tuple)):
         return [to_plain(v) for v in obj]
     return obj
+
+
+def read_toml(path, what: str) -> dict:
+    """Parse the TOML file ``path``; a missing file or invalid TOML is a :class:`SettingsError`
+    that names ``what`` (e.g. "rig file") and the path."""
+    import tomllib
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise SettingsError(f"{what} {str(path)!r} does not exist")
+    try:
+        return tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise SettingsError(f"{what} {str(path)!r} is not valid TOML: {exc}") from exc
+
+
+def load_toml_dataclass(cls, path, what: str, mapping: Mapping[str, Any] | None = None):
+    """:func:`load_dataclass` of a TOML file; errors name ``what``, the path and the dotted key."""
+    mapping = read_toml(path, what) if mapping is None else mapping
+    try:
+        return load_dataclass(cls, mapping)
+    except SettingsError as exc:
+        raise SettingsError(f"{what} {str(path)!r}: {exc}") from exc

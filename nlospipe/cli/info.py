@@ -29,6 +29,11 @@ def info(
         return
     state = "complete" if record.get("complete") else "[yellow]partial[/]"
     console.print(f"[bold]{opened.path}[/]: {record['kind']} store, schema v{record['schema_version']}, {state}")
+    progress = (record.get("metadata") or {}).get("progress")
+    if not record.get("complete") and isinstance(progress, dict) and opened.has(str(progress.get("array"))):
+        done = opened.array(str(progress["array"]))
+        console.print(f"  [yellow]partial[/]: {int(done.sum())} of {done.size} {progress.get('axis', 'slices')} "
+                      f"slices written; continue the command that wrote it with --resume")
     console.print(f"  id {record['id']}, written {record['created']} by nlospipe {record['package_version']}")
     if record.get("command"):
         console.print(f"  command: {record['command']}")
@@ -50,4 +55,9 @@ def info(
         table.add_row(name, " x ".join(map(str, node.shape)), str(node.dtype), ", ".join(attrs.get("axes", [])),
                       str(attrs.get("units", "")))
     console.print(table)
-    console.print("checksum verified" if not quick else "checksum not verified (--quick)")
+    if quick:
+        console.print("checksum not verified (--quick)")
+    elif not record.get("complete") and record.get("checksum") is None:
+        console.print("checksum not verified: a partial store gets its checksum when it is complete")
+    else:
+        console.print("checksum verified")

@@ -9,7 +9,6 @@ Times are nanoseconds, frequencies MHz. See ``docs/rig.md`` for every key.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -17,7 +16,7 @@ from typing import Optional
 import numpy as np
 
 from nlospipe.errors import SettingsError
-from nlospipe.strict import field_spec, load_dataclass, to_plain
+from nlospipe.strict import field_spec, load_dataclass, load_toml_dataclass, to_plain
 
 Vec3 = tuple[float, float, float]
 
@@ -211,16 +210,7 @@ def rig_from_dict(mapping: dict, base_dir: Path | str = ".") -> Rig:
 def load_rig(path: str | Path) -> Rig:
     """Read and strictly validate a rig TOML file; errors name the offending key."""
     path = Path(path)
-    if not path.is_file():
-        raise SettingsError(f"rig file {str(path)!r} does not exist")
-    try:
-        mapping = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise SettingsError(f"rig file {str(path)!r} is not valid TOML: {exc}") from exc
-    try:
-        return rig_from_dict(mapping, path.parent)
-    except SettingsError as exc:
-        raise SettingsError(f"rig file {str(path)!r}: {exc}") from exc
+    return Rig(load_toml_dataclass(RigSettings, path, "rig file"), path.parent)
 
 
 def replace(settings, **changes):

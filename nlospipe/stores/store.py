@@ -15,7 +15,8 @@ The root group attribute ``nlospipe`` is a JSON object::
     settings        the settings of the stage that wrote it
     inputs          [{id, kind, path, checksum}] of every store it was made from
     metadata        kind-specific attributes (voxel grid, geometry hash, ...)
-    checksum        "sha256:<hex>" over every array (name, dtype, shape, bytes; sorted by name)
+    checksum        "sha256:<hex>" over every array (name, dtype, shape, bytes; sorted by name);
+                    null in a partial store written in place (nlospipe.stores.inplace)
 
 Atomic writes
 -------------
@@ -144,6 +145,32 @@ def _default_chunks(data: np.ndarray) -> tuple[int, ...]:
     return (rows,) + tuple(max(1, s) for s in data.shape[1:])
 
 
+def now_utc() -> str:
+    """The current UTC time, ISO 8601 to the second (the record's ``created``)."""
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def build_record(kind: str, *, rig: dict | None, settings: dict, inputs=(), metadata: dict | None = None,
+                 complete: bool, checksum: str | None) -> dict:
+    """A provenance record (see the module docstring), checked to be plain JSON."""
+    record = {
+        "kind": kind,
+        "schema_version": SCHEMA_VERSION,
+        "id": str(uuid.uuid4()),
+        "created": now_utc(),
+        "package_version": __version__,
+        "command": " ".join(Path(sys.argv[0]).name if i == 0 else a for i, a in enumerate(sys.argv)),
+        "complete": complete,
+        "rig": jsonable(rig),
+        "settings": jsonable(settings),
+        "inputs": [store.reference() for store in inputs],
+        "metadata": jsonable(metadata or {}),
+        "checksum": checksum,
+    }
+    json.dumps(record)  # fail here, not in zarr, on anything that is not JSON
+    return record
+
+
 @contextmanager
 def create_store(path: str | Path, kind: str, *, rig: dict | None, settings: dict,
                  inputs: list["Store"] | tuple = (), metadata: dict | None = None,
@@ -170,21 +197,8 @@ def create_store(path: str | Path, kind: str, *, rig: dict | None, settings: dic
         missing = sorted(set(KINDS[kind]) - writer.written)
         if missing:
             raise ValueError(f"a {kind!r} store needs arrays {missing}")
-        record = {
-            "kind": kind,
-            "schema_version": SCHEMA_VERSION,
-            "id": str(uuid.uuid4()),
-            "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-            "package_version": __version__,
-            "command": " ".join(Path(sys.argv[0]).name if i == 0 else a for i, a in enumerate(sys.argv)),
-            "complete": True,
-            "rig": jsonable(rig),
-            "settings": jsonable(settings),
-            "inputs": [store.reference() for store in inputs],
-            "metadata": jsonable(metadata or {}),
-            "checksum": writer.checksum(),
-        }
-        json.dumps(record)  # fail here, not in zarr, on anything that is not JSON
+        record = build_record(kind, rig=rig, settings=settings, inputs=inputs, metadata=metadata,
+                              complete=True, checksum=writer.checksum())
         writer.group.attrs[RECORD_KEY] = record
         _replace(tmp, path, overwrite)
     except BaseException:
@@ -320,7 +334,9 @@ def open_store(path: str | Path, kind: str | tuple[str, ...] | None = None, *, v
                              f"{len(spec.axes)} {spec.axes}")
         if np.dtype(node.dtype) != np.dtype(spec.dtype):
             raise StoreError(f"{label} is damaged: array {name!r} has dtype {node.dtype}, expected {spec.dtype}")
-    if verify:
+    if verify and (record.get("complete", False) or record.get("checksum") is not None):
+        # a partial store written in place has no checksum until it is complete
+        # (nlospipe.stores.inplace); there is nothing to compare against
         try:
             actual = store.compute_checksum()
         except Exception as exc:

@@ -1,0 +1,134 @@
+"""``nlospipe capture`` end to end with typer's CliRunner: the contract forms, faults, resume, errors."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from nlospipe.cli import app
+from nlospipe.stores.store import open_store
+
+ROOT = Path(__file__).resolve().parents[2]
+SMALL = ROOT / "calib" / "rigs" / "small.toml"
+runner = CliRunner()
+
+
+def invoke(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    result.text = " ".join(result.output.split())
+    return result
+
+
+def test_contract_capture_then_resume_then_info(tmp_path):
+    out = tmp_path / "run" / "capture.zarr"
+    result = invoke("capture", "--device", "sim", "--scene", "letters", "--rig", SMALL, "--frames", "2", "-o", out)
+    assert result.exit_code == 0, result.output
+    assert "wrote capture store" in result.text and "23 of 23 frequencies" in result.text
+    assert "on hardware about" in result.text and "exceeds the shutter limit" in result.text
+    store = open_store(out, "capture", verify=True)
+    assert store.settings["device"] == "sim" and store.settings["frames"] == 2
+    assert store.metadata["exposure_scale"] == pytest.approx(0.192)
+    again = invoke("capture", "--device", "sim", "--scene", "letters", "--rig", SMALL, "--frames", "2", "-o", out,
+                   "--resume")
+    assert again.exit_code == 0 and "already complete; nothing to resume" in again.text
+    exists = invoke("capture", "--device", "sim", "--scene", "letters", "--rig", SMALL, "--frames", "2", "-o", out)
+    assert exists.exit_code == 1 and "already exists (complete)" in exists.text
+
+
+def test_fault_then_info_partial_then_resume(tmp_path, rig_files):
+    out = tmp_path / "capture.zarr"
+    args = ("capture", "--device", "sim", "--rig", rig_files["tiny"], "--frames", "2", "-o", out)
+    cut = invoke(*args, "--sim-fault", "usb-disconnect@5x*")
+    assert cut.exit_code == 1
+    assert "error:" in cut.text and "partial store" in cut.text and "keeps 2 of 5 frequencies" in cut.text
+    info = invoke("info", out)
+    assert info.exit_code == 0 and "partial" in info.text and "2 of 5 frequency slices written" in info.text
+    assert "checksum not verified: a partial store" in info.text
+    plain = invoke(*args)
+    assert plain.exit_code == 1 and "continue it with --resume" in plain.text
+    resumed = invoke(*args, "--resume")
+    assert resumed.exit_code == 0, resumed.output
+    assert "3 of 5 frequencies this run" in resumed.text
+    assert "complete" in invoke("info", out).text
+
+
+def test_contract_calibration(tmp_path, rig_files):
+    out = tmp_path / "calib-capture.zarr"
+    result = invoke("capture", "--calibration", "--device", "sim", "--rig", rig_files["tiny"], "--frames", "3",
+                    "-o", out)
+    assert result.exit_code == 0, result.output
+    assert "wrote calibration_capture store" in result.text and "40 delays" in result.text
+    store = open_store(out, "calibration_capture", verify=True)
+    assert store.array("measurements").shape == (40, 5, 2) and store.has("ambient_intensity")
+    assert store.settings["dark_frames"] == 3 and store.settings["calibration"] is True
+
+
+def _profiles(tmp_path):
+    mod = tmp_path / "mod.toml"
+    mod.write_text('kind = "modulation"\nport = "/nonexistent/ttyUSB9"\nretries = 0\n')
+    cam = tmp_path / "cam.toml"
+    cam.write_text('kind = "camera"\nretries = 0\n')
+    return mod, cam
+
+
+def test_contract_usb_without_hardware_fails_clearly(tmp_path):
+    mod, cam = _profiles(tmp_path)
+    out = tmp_path / "capture.zarr"
+    result = invoke("capture", "--device", "usb", "--rig", SMALL, "--frames", "10", "-o", out,
+                    "--modulation-profile", mod, "--camera-profile", cam)
+    assert result.exit_code == 1
+    assert ("no USB backend" in result.text or "no camera with USB id 1209:0001" in result.text
+            or "cannot open the modulation unit" in result.text), result.output
+    assert not out.exists()
+
+
+def test_usb_path_runs_the_same_driver_against_the_emulated_backend(tmp_path, rigs, monkeypatch):
+    """``--device usb`` code path (usb_devices) with pyusb's find pointed at the emulator and the port at its URL."""
+    import usb.core
+
+    from nlospipe.devices.emulators.bench import scene_bench
+    from nlospipe.stages.capture import CaptureSettings, run_capture, usb_devices
+
+    rig = rigs["tiny"]
+    bench, rendered = scene_bench(rig, "letters")
+    real_find = usb.core.find
+    monkeypatch.setattr(usb.core, "find", lambda **kw: real_find(**(kw | {"backend": bench.usb_backend})))
+    devices = usb_devices(rig, port=bench.serial_url)
+    settings = CaptureSettings(frames=2, device="usb", scene="letters")
+    result = run_capture(rig, settings, tmp_path / "c.zarr", devices)
+    assert result.complete
+    store = open_store(tmp_path / "c.zarr", verify=True)
+    assert store.metadata["devices"]["kind"] == "usb" and not store.has("truth/depth_m")
+    assert store.settings["seed"] is None
+    bench.close()
+
+
+@pytest.mark.parametrize("args, message", [
+    (("--device", "gpu"), "--device must be 'sim' or 'usb'"),
+    (("--device", "sim", "--calibration", "--scene", "letters"), "--scene does not apply"),
+    (("--device", "usb", "--sim-fault", "usb-absent"), "--sim-fault needs --device sim"),
+    (("--device", "sim", "--scene", "teapot"), "unknown scene 'teapot'"),
+    (("--device", "sim", "--sim-fault", "meltdown@3"), "bad fault 'meltdown@3'"),
+    (("--device", "sim", "--shutter-us", "5000"), "shutter 5000 us is outside"),
+    (("--device", "sim", "--frames", "0"), "frames must be at least 1"),
+    (("--device", "sim", "--resume", "--overwrite"), "not both"),
+])
+def test_bad_options(tmp_path, args, message):
+    result = invoke("capture", "--rig", SMALL, "-o", tmp_path / "c.zarr", *args)
+    assert result.exit_code == 1 and message in result.text, result.output
+    assert not (tmp_path / "c.zarr").exists()
+
+
+def test_capture_does_not_import_the_solver_stack(tmp_path, rig_files):
+    code = ("import sys\nfrom nlospipe.cli import app\n"
+            f"try:\n    app(['capture', '--device', 'sim', '--rig', {str(rig_files['tiny'])!r}, '--frames', '1', "
+            f"'-o', {str(tmp_path / 'c.zarr')!r}])\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+            "bad = sorted(m for m in sys.modules if m.startswith(('nlospipe.solvers', 'nlospipe.stages.reconstruct', "
+            "'nlospipe.stages.model')))\nprint('HEAVY', bad)\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert "HEAVY []" in done.stdout
