@@ -10,7 +10,10 @@ import typer
 
 from nlospipe import __version__
 from nlospipe.cli import bench as _bench
+from nlospipe.cli import calibrate as _calibrate
+from nlospipe.cli import capture as _capture
 from nlospipe.cli import info as _info
+from nlospipe.cli import prefactor as _prefactor
 from nlospipe.cli import reconstruct as _reconstruct
 from nlospipe.cli import simulate as _simulate
 
@@ -28,6 +31,9 @@ app.command("render")(_reconstruct.render)
 app.command("evaluate")(_reconstruct.evaluate)
 app.command("info")(_info.info)
 app.command("bench")(_bench.bench)
+app.command("capture")(_capture.capture)
+app.command("calibrate")(_calibrate.calibrate)
+app.command("prefactor")(_prefactor.prefactor)
 
 
 def _version(value: bool):

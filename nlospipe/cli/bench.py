@@ -13,7 +13,8 @@ from nlospipe.cli.common import user_errors
 def bench(
     workload: str = typer.Argument("small", help="small (seconds), paper (165x120 px, 5 cm voxels) or fine (2.5 cm)"),
     output: Path = typer.Option(Path("run/bench"), "-o", "--output", help="folder for the simulated stores and results"),
-    configs: str = typer.Option("full,fast,fbp", "--configs", help="comma-separated: full, fast (preset), fbp (baseline)"),
+    configs: str = typer.Option("full,prefactored,fast,fbp", "--configs",
+                                help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp (baseline)"),
     scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
     scaling: bool = typer.Option(False, "--scaling", help="also time P against pixels, voxels and time bins"),
 ):
@@ -37,13 +38,13 @@ def bench(
     png_path = output / workload / "bench.png"
     save(result, json_path, png_path)
     table = Table(title=f"nlospipe bench {workload} on {result.machine}")
-    for column in ("scene", "config", "model s", "solve s", "peak MB", "P MB", "median m", "p90 m", "<=15 cm",
+    for column in ("scene", "config", "prefactor s", "model s", "solve s", "peak MB", "P MB", "median m", "p90 m", "<=15 cm",
                    "recall", "false pos", "albedo err"):
         table.add_column(column, justify="right")
     for row in result.rows:
         m = row["metrics"]
         fmt = lambda v, spec: "-" if v is None or v != v else format(v, spec)  # noqa: E731
-        table.add_row(row["scene"], row["config"], fmt(row["seconds_model"], ".1f"), fmt(row["seconds_solve"], ".1f"),
+        table.add_row(row["scene"], row["config"], fmt(row["seconds_prefactor"], ".1f"), fmt(row["seconds_model"], ".1f"), fmt(row["seconds_solve"], ".1f"),
                       fmt(row["peak_rss_mb"], ".0f"), fmt(row["operator_mb"], ".0f"), fmt(m.get("depth_median_m"), ".3f"),
                       fmt(m.get("depth_p90_m"), ".3f"), fmt(m.get("within_15cm"), ".2f"), fmt(m.get("recall"), ".2f"),
                       fmt(m.get("false_positive_rate"), ".2f"), fmt(m.get("albedo_rel_error"), ".3f"))

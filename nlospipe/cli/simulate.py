@@ -106,3 +106,34 @@ def correlation(
 
     path = write_true_calibration(load_rig_option(rig), output, overwrite)
     console.print(f"wrote calibration store {path}")
+
+
+@app.command("target")
+@user_errors
+def target(
+    rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
+    output: Path = typer.Option(..., "-o", "--output", help="folder for the images, geometry.toml and truth.npz"),
+    rows: int = typer.Option(5, "--rows", help="dots per column of the grid"),
+    cols: int = typer.Option(7, "--cols", help="dots per row of the grid"),
+    fill: float = typer.Option(0.6, "--fill", help="fraction of the view's width the grid spans"),
+    views: int = typer.Option(3, "--views", help="extra images of the board tilted towards the camera"),
+    noise: float = typer.Option(0.01, "--noise", help="image noise (board 0.9, dots 0.1)"),
+    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    perturb: bool = typer.Option(True, "--perturb/--exact", help="true camera = the rig's perturbed slightly, or exact"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="write into a non-empty folder"),
+):
+    """Synthetic images of a dot-grid target on the wall (and the laser spot) for calibrate --geometry."""
+    from nlospipe.cli.display import console
+    from nlospipe.errors import SettingsError
+    from nlospipe.stages.target_images import TargetImageSettings, write_target_images
+
+    if rows < 2 or cols < 2:
+        raise SettingsError("--rows and --cols must be at least 2")
+    if not 0.1 <= fill <= 0.95:
+        raise SettingsError("--fill must be between 0.1 and 0.95")
+    if views < 0 or noise < 0:
+        raise SettingsError("--views and --noise must be >= 0")
+    files = write_target_images(load_rig_option(rig), output,
+                                TargetImageSettings(rows, cols, fill, views, noise, seed, perturb), overwrite)
+    spot = "spot.tif" if files["spot_in_view"] else "no spot image (the rig's laser spot is outside the view)"
+    console.print(f"wrote wall.tif, {files['views']} view(s), {spot}, geometry.toml and truth.npz to {output}")

@@ -142,6 +142,7 @@ class SimulatedCalibration:
     direct_time_ns: float            # path time laser -> patch centre -> camera
     patch: tuple[int, int, int, int]  # row0, row1, col0, col1 (half-open)
     patch_electrons: float           # signal electrons per frame per pixel
+    ambient_intensity: np.ndarray | None = None  # (F, P) DN, laser-off mean of A + B over the patch
 
 
 def simulate_calibration(rig: Rig, frames: int, seed: int = 0, ambient: bool = True,
@@ -153,6 +154,10 @@ def simulate_calibration(rig: Rig, frames: int, seed: int = 0, ambient: bool = T
     (``t_direct,p`` is that pixel's exact laser -> wall -> camera time). A neutral-density
     attenuation sets the direct signal so that each tap sits at half of full scale
     (signal + ambient = full well electrons per frame). Noise as in :func:`add_noise`.
+
+    A laser-off reading of the same patch and frames (ambient light only, noise stream
+    ``streams.stream(seed, CALIBRATION_DARK)``) gives ``ambient_intensity``, the level that
+    calibration subtracts from ``intensity`` to get the signal electrons.
     """
     if frames < 1:
         raise SettingsError("frames must be at least 1")
@@ -187,8 +192,12 @@ def simulate_calibration(rig: Rig, frames: int, seed: int = 0, ambient: bool = T
         if progress is not None:
             progress(1)
     shape = (len(delays_ns), n_freq, n_phase)
+    rng = streams.stream(seed, streams.CALIBRATION_DARK)
+    dark_total = np.broadcast_to(ambient_e[:, None], (len(points), n_freq * n_phase))
+    _, dark, _, _ = read_out(dark_total, np.zeros(dark_total.shape), frames, taps, rng)
     return SimulatedCalibration(out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape), delays_ns,
-                                direct_centre_ns, (r0, r0 + patch_px, c0, c0 + patch_px), float(signal_e.mean()))
+                                direct_centre_ns, (r0, r0 + patch_px, c0, c0 + patch_px), float(signal_e.mean()),
+                                dark.mean(axis=0).reshape(n_freq, n_phase))
 
 
 def true_correlation_matrix(rig: Rig) -> np.ndarray:

@@ -15,6 +15,7 @@ CALIBRATION_NOISE = 2   # index: delay
 SURFACE_SAMPLES = 3
 HEIGHT_FIELD = 4
 TRUTH_SAMPLES = 5
+CALIBRATION_DARK = 6  # the laser-off reading of the calibration sweep
 
 
 def stream(seed: int, purpose: int, *index: int) -> np.random.Generator:

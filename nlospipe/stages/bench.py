@@ -6,6 +6,8 @@ own peak resident memory), and ``evaluate`` scores the result against the ground
 
 ``full``      the default solver on ``||C P v - h||`` (ADMM, 3 IRL1 rounds, 30 iterations each)
 ``fast``      the ``--preset fast`` settings (patches two voxels wide, 1 round of 20 iterations)
+``prefactored`` pre-factoring (``prefactor --method tikhonov``: i = C^-1 h with a GCV-chosen
+              regularisation) then the default solver on ``||P v - i||``; its time includes prefactor
 ``fbp``       the baseline: filtered backprojection (Velten et al. 2012): ``A^T h`` (back-projection
               through C and P, i.e. a matched filter) followed by a Laplacian filter along depth,
               negative values clipped; scored with the same peak reading as our solver.
@@ -47,7 +49,7 @@ WORKLOADS = {
     "paper": Workload("calib/rigs/paper.toml", ("letters", "mirror", "albedo", "empty"), 0.05),
     "fine": Workload("calib/rigs/paper.toml", ("letters",), 0.025, pixel_bin=7),
 }
-CONFIGS = ("full", "fast", "fbp")
+CONFIGS = ("full", "prefactored", "fast", "fbp")
 
 
 def preset(name: str, voxel_size_m: float | None, pixel_bin: int, rig):
@@ -85,7 +87,16 @@ def _run_config(args) -> dict:
     rig = rig_of(open_store(capture))
     settings, solver = preset("fast" if config == "fast" else "full", voxel, pixel_bin, rig)
     t0 = time.perf_counter()
-    problem = load_problem(capture, calibration, settings)
+    t_prefactor = 0.0
+    source, cal = capture, calibration
+    if config == "prefactored":
+        from nlospipe.stages.prefactor import PrefactorSettings, prefactor
+
+        source = str(Path(out_dir) / f"transient-{Path(capture).stem}.zarr")
+        prefactor(capture, source, calibration, PrefactorSettings(method="tikhonov"), overwrite=True)
+        t_prefactor = time.perf_counter() - t0
+        cal = None
+    problem = load_problem(source, cal, settings)
     t_model = time.perf_counter() - t0
     t1 = time.perf_counter()
     if config == "fbp":
@@ -106,8 +117,8 @@ def _run_config(args) -> dict:
         from nlospipe.stages.surface import DEFAULT_THRESHOLD as threshold
     metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"], threshold)
     op_info = problem.info["operator"]
-    return {"config": config, "seconds_model": t_model, "seconds_solve": t_solve,
-            "seconds_total": t_model + t_solve, "iterations": iterations,
+    return {"config": config, "seconds_prefactor": t_prefactor, "seconds_model": t_model - t_prefactor,
+            "seconds_solve": t_solve, "seconds_total": t_model + t_solve, "iterations": iterations,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "operator_nnz": op_info.get("nnz"), "operator_mb": (op_info.get("estimated_bytes") or 0) / 1e6,
             "patches": op_info["patches"], "voxels": op_info["voxels"], "metrics": metrics}
@@ -291,7 +302,7 @@ def save(result: BenchResult, json_path: Path, png_path: Path | None) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    markers = {"full": "o", "fast": "s", "fbp": "^"}
+    markers = {"full": "o", "prefactored": "D", "fast": "s", "fbp": "^"}
     for row in result.rows:
         error = row["metrics"].get("depth_median_m")
         if error is None or not np.isfinite(error):

@@ -121,6 +121,8 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         pixel_index = source.array("pixel_index").astype(np.int64)
         points, normals = source.array("wall_points"), source.array("wall_normals")
         values = source.array("transient").astype(np.float64)
+        if source.has("masked"):  # pixels prefactor could not recover: leave them out of their patch
+            values[source.array("masked").astype(bool)] = np.nan
         time_ns = source.array("time_ns")
         correlation = None
     else:

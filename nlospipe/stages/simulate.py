@@ -13,6 +13,7 @@ from nlospipe.rig.geometry import volume_grid
 from nlospipe.simulator import rig_sim
 from nlospipe.simulator.noise import EXACT_FRAMES, TapModel
 from nlospipe.simulator.radiometry import ambient_electrons, signal_constant
+from nlospipe.stores.schema import OPTIONAL_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store
 
 
@@ -97,10 +98,11 @@ def write_calibration_capture(rig: Rig, frames: int, seed: int, output: str | Pa
     }
     settings = {"frames": frames, "seed": seed, "ambient": ambient}
     with create_store(output, "calibration_capture", rig=rig.to_dict(), settings=settings, metadata=metadata,
-                      overwrite=overwrite) as out:
+                      overwrite=overwrite, extra_specs=OPTIONAL_ARRAYS["calibration_capture"]) as out:
         out.put("measurements", cal.measurements)
         out.put("intensity", cal.intensity)
         out.put("saturated_fraction", cal.saturated_fraction)
+        out.put("ambient_intensity", cal.ambient_intensity)
         out.put("delays_ns", cal.delays_ns)
         out.put("frequencies_mhz", rig.settings.pmd.frequencies_mhz)
         out.put("phases_deg", rig.settings.pmd.phases_deg)

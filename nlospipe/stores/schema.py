@@ -88,3 +88,32 @@ TRUTH_ARRAYS: dict[str, ArraySpec] = {
                                  "fraction of each voxel's column cross-section covered by surface"),
 }
 """Ground truth written by ``simulate capture`` (optional group of a capture store)."""
+
+OPTIONAL_ARRAYS: dict[str, dict[str, ArraySpec]] = {
+    "calibration_capture": {
+        "ambient_intensity": ArraySpec(("frequency", "phase"), "float32", "DN",
+                                       "laser-off tap sum A + B averaged over the patch (ambient level)"),
+    },
+    "calibration": {
+        "singular_values": ArraySpec(("singular",), "float64", "DN per (electron/frame)",
+                                     "singular values of correlation, descending"),
+        "correlation_harmonic": ArraySpec(("measurement", "time"), "float32", "DN per (electron/frame)",
+                                          "bin means of the harmonic model (fundamental + 3 harmonics)"),
+        "harmonic_coefficients": ArraySpec(("frequency", "phase", "coefficient"), "float64",
+                                           "DN per (electron/frame)",
+                                           "offset, then Re and Im of alpha_k, k = 1..4, of "
+                                           "C(t) = offset + sum_k Re[alpha_k exp(i 2 pi k f (t - t_ref))]"),
+        "rejected": ArraySpec(("measurement",), "bool", "",
+                              "calibration row rejected (saturated or not finite), filled from the harmonic fit"),
+        "wall_points": ArraySpec(("y", "x", "xyz"), "float64", "m",
+                                 "calibrated wall point seen by each pixel (world frame); NaN: no wall"),
+        "wall_normals": ArraySpec(("y", "x", "xyz"), "float64", "", "unit wall normal at each pixel"),
+        "laser_spot": ArraySpec(("xyz",), "float64", "m", "calibrated laser spot on the wall (world frame)"),
+        "camera_position": ArraySpec(("xyz",), "float64", "m", "calibrated camera centre (world frame)"),
+    },
+    "transient": {
+        "masked": ArraySpec(("pixel",), "bool", "",
+                            "sample masked by prefactor (saturated or non-finite data); its transient is 0"),
+    },
+}
+"""Arrays a store of a kind may hold beyond the required ones (written by calibrate and prefactor)."""

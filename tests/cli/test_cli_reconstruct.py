@@ -158,3 +158,23 @@ def test_evaluate_needs_ground_truth(stores):
     volume = folder / "volume-t.zarr"
     code, out = run("evaluate", volume, "--truth", paths["calib"])
     assert code == 1 and "'calibration' store" in out
+
+
+def test_masked_pixels_of_a_transient_are_left_out(stores, tmp_path):
+    """A transient store's ``masked`` pixels (prefactor could not recover them) do not enter the patches."""
+    import shutil
+
+    import zarr
+
+    folder, paths = stores
+    copy = tmp_path / "masked.zarr"
+    shutil.copytree(paths["transient"], copy)
+    group = zarr.open_group(str(copy), mode="r+")
+    n = group["transient"].shape[0]
+    mask = np.zeros(n, bool)
+    mask[: n // 2] = True
+    group.create_array("masked", data=mask)
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+
+    problem = load_problem(copy, None, ReconstructSettings())
+    assert problem.info["masked_pixels"] == n // 2

@@ -1,0 +1,227 @@
+"""Store-level pre-factoring: a ``capture`` plus a ``calibration`` store -> a ``transient`` store.
+
+For every valid pixel ``n`` of the capture (row-major order of ``valid``) the measurements
+``h_n`` (F x P values, DN, frequency-major then phase) are solved for the transient ``i_n`` with
+``h_n = C i_n`` (:mod:`nlospipe.solvers.istep`). Pixels with a saturated measurement or a
+non-finite value are *masked*: they are left out of the solve, their transient is written as
+0, the optional array ``masked`` flags them and the record lists them; no NaN is propagated.
+The per-pixel ``cos^4`` fall-off stays in the transient (reconstruct divides it out).
+
+Noise: the capture's ``variance`` (one frame's variance of ``A - B``) over ``metadata.frames``
+gives each measurement's noise variance; it sets the data weights of heide2013 and the reported
+chi-square. Geometry: ``wall_points``/``wall_normals`` come from the calibration store when it
+holds a calibrated wall map (``geometry="auto"`` or ``"calibration"``), else from the rig.
+
+The output has the layout of ``simulate transient`` (``transient`` (N, T) float32 electrons per
+frame per bin, ``time_ns``, ``wall_points``, ``wall_normals``, ``pixel_index``), the capture's
+``truth/`` group when present, and ``inputs = [capture, calibration]``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from nlospipe.errors import NlosError, SettingsError
+from nlospipe.progress import QUIET
+from nlospipe.rig.config import rig_from_dict
+from nlospipe.rig.geometry import wall_map
+from nlospipe.solvers.istep.heide2013 import Heide2013Settings
+from nlospipe.stages.calibrate import check_same_rig
+from nlospipe.stores.schema import OPTIONAL_ARRAYS, TRUTH_ARRAYS
+from nlospipe.stores.store import check_output_path, create_store, open_store
+
+METHODS = ("heide2013", "lin2014", "tikhonov")
+RIG_METADATA_KEYS = ("grid", "signal_constant_e_m2", "ambient_electrons_on_axis", "gain_e_per_dn", "full_scale_dn")
+MAX_LISTED_PIXELS = 1000
+
+
+@dataclass(frozen=True)
+class PrefactorSettings:
+    """``method`` (heide2013, lin2014, tikhonov); Tikhonov's ``tikhonov_lambda`` (relative to the
+    largest singular value of C; None: chosen by ``tikhonov_rule``, gcv or discrepancy); Lin's
+    ``kaiser_beta``; heide2013's settings; ``geometry`` (auto, calibration, rig)."""
+
+    method: str = "heide2013"
+    tikhonov_lambda: float | None = None
+    tikhonov_rule: str = "gcv"
+    kaiser_beta: float = 6.0
+    heide: Heide2013Settings = field(default_factory=Heide2013Settings)
+    geometry: str = "auto"
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise SettingsError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.tikhonov_lambda is not None and not (np.isfinite(self.tikhonov_lambda) and self.tikhonov_lambda > 0):
+            raise SettingsError("tikhonov_lambda must be > 0")
+        if self.tikhonov_rule not in ("gcv", "discrepancy"):
+            raise SettingsError("tikhonov_rule must be gcv or discrepancy")
+        if not (np.isfinite(self.kaiser_beta) and self.kaiser_beta >= 0):
+            raise SettingsError("kaiser_beta must be >= 0")
+        if self.geometry not in ("auto", "calibration", "rig"):
+            raise SettingsError("geometry must be auto, calibration or rig")
+
+
+@dataclass
+class PrefactorInput:
+    """The arrays the solver needs (valid pixels in row-major order)."""
+
+    correlation: np.ndarray       # (M, T)
+    time_ns: np.ndarray
+    frequencies_mhz: np.ndarray
+    n_phases: int
+    pixel_index: np.ndarray       # (N, 2)
+    measurements: np.ndarray      # (N, M) float64, masked rows set to 0
+    noise_std: np.ndarray | None  # (N, M) or None
+    masked: np.ndarray            # (N,) bool
+    reasons: dict                 # reason -> count
+    wall_points: np.ndarray
+    wall_normals: np.ndarray
+    geometry_source: str
+
+
+def load_inputs(capture, calibration, geometry: str = "auto") -> PrefactorInput:
+    """Check that the two stores belong together and gather the arrays (masking bad pixels)."""
+    check_same_rig(capture.rig, calibration.rig, f"the capture {str(capture.path)!r}",
+                   f"the calibration {str(calibration.path)!r}", sections=("camera", "laser", "wall", "pmd"))
+    freqs, cal_freqs = capture.array("frequencies_mhz"), calibration.array("frequencies_mhz")
+    if freqs.shape != cal_freqs.shape or not np.allclose(freqs, cal_freqs):
+        raise NlosError(f"mismatched frequencies: the capture has {len(freqs)}, the calibration {len(cal_freqs)} "
+                        f"(or different values)")
+    phases, cal_phases = capture.array("phases_deg"), calibration.array("phases_deg")
+    if phases.shape != cal_phases.shape or not np.allclose(phases, cal_phases):
+        raise NlosError("mismatched phases between the capture and the calibration")
+    correlation = calibration.array("correlation").astype(np.float64)
+    time_ns = calibration.array("time_ns")
+    if correlation.shape != (len(freqs) * len(phases), len(time_ns)):
+        raise NlosError(f"the calibration's correlation has shape {correlation.shape}, expected "
+                        f"({len(freqs) * len(phases)}, {len(time_ns)})")
+    if not np.all(np.isfinite(correlation)):
+        raise NlosError(f"the calibration {str(calibration.path)!r} has non-finite values in its correlation matrix")
+    valid = capture.array("valid")
+    rows, cols = np.nonzero(valid)
+    pixel_index = np.stack([rows, cols], axis=1).astype(np.int32)
+    h = capture.array("measurements")[rows, cols].reshape(len(rows), -1).astype(np.float64)
+    saturated = capture.array("saturated")[rows, cols].reshape(len(rows), -1).any(axis=1)
+    finite = np.isfinite(h).all(axis=1)
+    masked = saturated | ~finite
+    reasons = {"saturated": int(saturated.sum()), "not finite": int((~finite & ~saturated).sum())}
+    h[masked] = 0.0
+    noise_std = None
+    frames = capture.metadata.get("frames")
+    if capture.has("variance") and isinstance(frames, (int, float)) and frames >= 1:
+        var = capture.array("variance")[rows, cols].reshape(len(rows), -1).astype(np.float64) / float(frames)
+        good = np.isfinite(var) & (var > 0)
+        if good[~masked].any():
+            fill = float(np.median(var[good & ~masked[:, None]]))
+            noise_std = np.sqrt(np.where(good, var, fill))
+    rig = rig_from_dict(capture.rig)
+    source = "rig"
+    points = normals = None
+    if geometry in ("auto", "calibration") and calibration.has("wall_points"):
+        cal_points = calibration.array("wall_points")
+        cal_normals = calibration.array("wall_normals")
+        expected = (rig.settings.camera.height_px, rig.settings.camera.width_px, 3)
+        if cal_points.shape != expected or cal_normals.shape != expected:
+            raise NlosError(f"the calibration's wall_points have shape {cal_points.shape}, expected {expected}")
+        points, normals = cal_points[rows, cols], cal_normals[rows, cols]
+        if not (np.isfinite(points).all() and np.isfinite(normals).all()):
+            raise NlosError("the calibrated wall map has no wall point for some valid pixel of the capture")
+        source = "calibration"
+    elif geometry == "calibration":
+        raise NlosError(f"the calibration {str(calibration.path)!r} holds no wall geometry (calibrate with --geometry)")
+    if points is None:
+        wall = wall_map(rig)
+        points, normals = wall.points[rows, cols], wall.normals[rows, cols]
+    return PrefactorInput(correlation, time_ns, freqs, len(phases), pixel_index, h, noise_std, masked, reasons,
+                          points, normals, source)
+
+
+def run_method(data: PrefactorInput, settings: PrefactorSettings, progress=QUIET):
+    """Solve the usable pixels with the chosen method; returns the :class:`IStepResult` (usable rows only)."""
+    usable = ~data.masked
+    h = data.measurements[usable]
+    sd = None if data.noise_std is None else data.noise_std[usable]
+    if settings.method == "tikhonov":
+        from nlospipe.solvers.istep.tikhonov import tikhonov
+
+        return tikhonov(data.correlation, h, settings.tikhonov_lambda, settings.tikhonov_rule, sd)
+    if settings.method == "lin2014":
+        from nlospipe.solvers.istep.lin2014 import lin2014
+
+        return lin2014(data.correlation, h, data.frequencies_mhz, data.n_phases, data.time_ns,
+                       settings.kaiser_beta, sd)
+    from nlospipe.solvers.istep.heide2013 import heide2013
+
+    with progress.task("heide2013 i-step (primal-dual)", total=settings.heide.iterations) as advance:
+        def show(record):
+            advance(1, status=f"r {record.primal_residual:.2e} s {record.dual_residual:.2e}")
+
+        return heide2013(data.correlation, h, data.pixel_index[usable], settings.heide, sd, show)
+
+
+def prefactor(input_path: str | Path, output: str | Path, calibration_path: str | Path | None,
+              settings: PrefactorSettings = PrefactorSettings(), overwrite: bool = False, progress=QUIET) -> dict:
+    """Recover the transient of every valid pixel and write a ``transient`` store; returns a summary."""
+    output = check_output_path(output, overwrite)
+    if calibration_path is None:
+        raise NlosError("prefactor needs --calibration CALIB.zarr (from 'nlospipe calibrate' or "
+                        "'nlospipe simulate correlation')")
+    t0 = time.perf_counter()
+    capture = open_store(input_path, "capture")
+    calibration = open_store(calibration_path, "calibration")
+    data = load_inputs(capture, calibration, settings.geometry)
+    n_masked = int(data.masked.sum())
+    if n_masked == len(data.masked):
+        raise NlosError(f"{str(input_path)!r}: no usable pixel (all {n_masked} are saturated or not finite)")
+    if n_masked:
+        detail = ", ".join(f"{count} {why}" for why, count in data.reasons.items() if count)
+        progress.note(f"masked {n_masked} of {len(data.masked)} pixels ({detail}); their transient is 0")
+    t_load = time.perf_counter() - t0
+    result = run_method(data, settings, progress)
+    transient = np.zeros((len(data.masked), data.correlation.shape[1]), np.float32)
+    values = np.nan_to_num(result.transient, nan=0.0, posinf=0.0, neginf=0.0)
+    transient[~data.masked] = values
+    progress.note(f"{settings.method}: relative residual {result.relative_residual:.4g}, chi2/measurement "
+                  f"{result.chi2:.4g}, {result.seconds:.2f} s")
+    if result.converged is False:
+        info = result.info
+        progress.note(f"note: {settings.method} did not converge in {result.iterations} iterations "
+                      f"(relative primal residual {info.get('primal_residual', float('nan')):.2e}, dual "
+                      f"{info.get('dual_residual', float('nan')):.2e}; tolerance {settings.heide.tol:g}); "
+                      f"raise --iterations to go further")
+    masked_list = data.pixel_index[data.masked][:MAX_LISTED_PIXELS].tolist()
+    metadata = {k: capture.metadata[k] for k in RIG_METADATA_KEYS if k in capture.metadata} | {
+        "source": "prefactor",
+        "method": settings.method,
+        "relative_residual": result.relative_residual,
+        "chi2_per_measurement": result.chi2,
+        "converged": result.converged,
+        "iterations": result.iterations,
+        "seconds_solve": result.seconds,
+        "seconds_load": t_load,
+        "masked_pixels": n_masked,
+        "masked_reasons": data.reasons,
+        "masked_pixel_index": masked_list,
+        "noise": "capture variance" if data.noise_std is not None else "none",
+        "geometry": data.geometry_source,
+        "solver": result.info,
+        "frames": capture.metadata.get("frames"),
+    }
+    with create_store(output, "transient", rig=capture.rig, settings=asdict(settings), inputs=[capture, calibration],
+                      metadata=metadata, overwrite=overwrite, extra_specs=OPTIONAL_ARRAYS["transient"]) as out:
+        out.put("transient", transient)
+        out.put("time_ns", data.time_ns)
+        out.put("wall_points", data.wall_points)
+        out.put("wall_normals", data.wall_normals)
+        out.put("pixel_index", data.pixel_index)
+        out.put("masked", data.masked)
+        for name in TRUTH_ARRAYS:
+            if capture.has(name):
+                out.put(name, capture.array(name))
+    return {"output": output, "method": settings.method, "relative_residual": result.relative_residual,
+            "chi2": result.chi2, "seconds": result.seconds, "converged": result.converged,
+            "iterations": result.iterations, "masked_pixels": n_masked, "geometry": data.geometry_source}

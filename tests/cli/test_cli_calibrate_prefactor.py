@@ -1,0 +1,110 @@
+"""``calibrate``, ``prefactor`` and ``simulate target`` end to end on the small rig, with typer's CliRunner."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from nlospipe.cli import app
+from nlospipe.stores.store import open_store
+
+RIGS = Path(__file__).resolve().parents[2] / "calib" / "rigs"
+SMALL, PAPER = RIGS / "small.toml", RIGS / "paper.toml"
+runner = CliRunner()
+
+
+def invoke(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    result.text = " ".join(result.output.split())
+    return result
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    assert invoke("simulate", "calibration", "--rig", SMALL, "--frames", "500", "-o", root / "sweep.zarr").exit_code == 0
+    assert invoke("simulate", "capture", "--rig", SMALL, "--frames", "10", "-o", root / "capture.zarr").exit_code == 0
+    return root
+
+
+def test_calibrate_prints_the_condition_number_and_the_spectrum(run):
+    result = invoke("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", run / "calib.zarr")
+    assert result.exit_code == 0, result.output
+    assert "condition number" in result.text and "singular spectrum: s1=" in result.text
+    assert "wrote calibration store" in result.text and "0 rejected rows" in result.text
+    store = open_store(run / "calib.zarr", "calibration", verify=True)
+    assert store.settings["model"] == "measured"
+    harmonic = invoke("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", run / "calib-h.zarr", "--model", "harmonic")
+    assert harmonic.exit_code == 0, harmonic.output
+    h = open_store(run / "calib-h.zarr")
+    np.testing.assert_array_equal(h.array("correlation"), h.array("correlation_harmonic"))
+
+
+@pytest.mark.parametrize("method, extra", [("tikhonov", []), ("lin2014", []), ("heide2013", ["--iterations", "10"])])
+def test_prefactor_each_method(run, method, extra):
+    if not (run / "calib.zarr").exists():
+        invoke("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", run / "calib.zarr")
+    out = run / f"t-{method}.zarr"
+    result = invoke("prefactor", run / "capture.zarr", "--calibration", run / "calib.zarr", "-o", out,
+                    "--method", method, *extra)
+    assert result.exit_code == 0, result.output
+    assert f"wrote transient store {out}" in result.text and "relative residual" in result.text
+    if method == "heide2013":
+        assert "NOT converged" in result.text and "did not converge in 10 iterations" in result.text
+    store = open_store(out, "transient", verify=True)
+    assert store.metadata["method"] == method and store.array("transient").shape == (374, 199)
+    assert invoke("info", "--quick", out).exit_code == 0
+
+
+def test_contract_form_with_the_exact_correlation(run):
+    assert invoke("simulate", "correlation", "--rig", SMALL, "-o", run / "exact.zarr").exit_code == 0
+    result = invoke("prefactor", run / "capture.zarr", "--calibration", run / "exact.zarr", "-o", run / "t.zarr",
+                    "--method", "tikhonov", "--tikhonov-rule", "discrepancy")
+    assert result.exit_code == 0, result.output
+    assert open_store(run / "t.zarr").metadata["solver"]["rule"] == "discrepancy"
+
+
+def test_geometry_from_synthetic_target_images(run):
+    result = invoke("simulate", "target", "--rig", SMALL, "--rows", "4", "--cols", "5", "--fill", "0.7",
+                    "-o", run / "target")
+    assert result.exit_code == 0, result.output
+    assert "no spot image" in result.text
+    result = invoke("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", run / "calib-geo.zarr",
+                    "--geometry", run / "target" / "geometry.toml")
+    assert result.exit_code == 0, result.output
+    assert "reprojection error: RMS" in result.text
+    store = open_store(run / "calib-geo.zarr", "calibration")
+    assert store.array("wall_points").shape == (18, 24, 3) and store.has("laser_spot")
+
+
+def test_clear_errors_for_bad_input(run, tmp_path):
+    cases = [
+        (("calibrate", run / "capture.zarr", "--rig", SMALL, "-o", tmp_path / "c.zarr"),
+         "is a 'capture' store, but a 'calibration_capture' store is needed"),
+        (("calibrate", run / "sweep.zarr", "--rig", PAPER, "-o", tmp_path / "c.zarr"), "mismatched rig"),
+        (("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", tmp_path / "c.zarr", "--model", "spline"),
+         "model must be 'measured' or 'harmonic'"),
+        (("prefactor", run / "capture.zarr", "-o", tmp_path / "t.zarr"), "prefactor needs --calibration"),
+        (("prefactor", run / "capture.zarr", "--calibration", tmp_path / "none.zarr", "-o", tmp_path / "t.zarr"),
+         "does not exist"),
+        (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr"),
+         "is a 'calibration_capture' store, but a 'calibration' store is needed"),
+        (("prefactor", run / "sweep.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr"),
+         "is a 'calibration_capture' store, but a 'capture' store is needed"),
+        (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr",
+          "--method", "fft"), "method must be one of heide2013, lin2014, tikhonov"),
+        (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr",
+          "--huber", "0"), "Huber threshold must be > 0"),
+        (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", run / "capture.zarr"),
+         "already exists; pass --overwrite"),
+    ]
+    for args, message in cases:
+        result = invoke(*args)
+        assert result.exit_code == 1, (args, result.output)
+        assert message in result.text, (args, result.text)
+    invoke("simulate", "correlation", "--rig", PAPER, "-o", tmp_path / "paper.zarr")
+    result = invoke("prefactor", run / "capture.zarr", "--calibration", tmp_path / "paper.zarr", "-o", tmp_path / "t.zarr")
+    assert result.exit_code == 1 and "mismatched rig" in result.text
