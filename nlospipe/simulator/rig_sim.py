@@ -13,12 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlospipe.errors import SettingsError
-from nlospipe.grid import C_LIGHT_M_PER_NS
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import laser_spot_normal, volume_grid, wall_map
 from nlospipe.scenes.catalog import build_scene
 from nlospipe.scenes.surfaces import SurfaceSamples
 from nlospipe.scenes.truth import ground_truth
+from nlospipe.rig.calibration_patch import calibration_patch
 from nlospipe.simulator import streams
 from nlospipe.simulator.noise import TapModel, read_out
 from nlospipe.simulator.radiometry import ambient_electrons, signal_constant, vignetting
@@ -162,23 +162,15 @@ def simulate_calibration(rig: Rig, frames: int, seed: int = 0, ambient: bool = T
     if frames < 1:
         raise SettingsError("frames must be at least 1")
     s = rig.settings
-    cam = s.camera
-    wall = wall_map(rig)
-    r0, c0 = (cam.height_px - patch_px) // 2, (cam.width_px - patch_px) // 2
-    region = (slice(r0, r0 + patch_px), slice(c0, c0 + patch_px))
-    inside = wall.valid[region]
-    if not inside.any():
-        raise SettingsError("the calibration patch at the image centre has no valid pixel")
-    points = wall.points[region][inside]
-    laser_origin = np.asarray(s.laser.origin, float)
-    camera = np.asarray(s.camera.position, float)
-    direct_ns = (np.linalg.norm(points - laser_origin, axis=1) + np.linalg.norm(points - camera, axis=1)) / C_LIGHT_M_PER_NS
-    centre = wall.points[r0 + patch_px // 2, c0 + patch_px // 2]
-    direct_centre_ns = float((np.linalg.norm(centre - laser_origin) + np.linalg.norm(centre - camera)) / C_LIGHT_M_PER_NS)
+    patch = calibration_patch(rig, patch_px)
+    (r0, r1), (c0, c1) = patch.rows, patch.cols
+    inside = patch.inside
+    direct_ns, direct_centre_ns = patch.direct_ns, patch.direct_centre_ns
+    region = (slice(r0, r1), slice(c0, c1))
     time_ns = s.pmd.time_ns
     delays_ns = time_ns - direct_centre_ns
     taps = TapModel.from_sensor(s.sensor)
-    ambient_e = ambient_electrons(rig) * vignetting(rig)[region][inside] if ambient else np.zeros(len(points))
+    ambient_e = ambient_electrons(rig) * vignetting(rig)[region][inside] if ambient else np.zeros(len(direct_ns))
     signal_e = np.maximum(s.sensor.full_well_e - ambient_e, 0.0)
     correlation = correlation_for_rig(rig)
     n_freq, n_phase = len(s.pmd.frequencies_mhz), len(s.pmd.phases_deg)
@@ -193,10 +185,10 @@ def simulate_calibration(rig: Rig, frames: int, seed: int = 0, ambient: bool = T
             progress(1)
     shape = (len(delays_ns), n_freq, n_phase)
     rng = streams.stream(seed, streams.CALIBRATION_DARK)
-    dark_total = np.broadcast_to(ambient_e[:, None], (len(points), n_freq * n_phase))
+    dark_total = np.broadcast_to(ambient_e[:, None], (len(direct_ns), n_freq * n_phase))
     _, dark, _, _ = read_out(dark_total, np.zeros(dark_total.shape), frames, taps, rng)
     return SimulatedCalibration(out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape), delays_ns,
-                                direct_centre_ns, (r0, r0 + patch_px, c0, c0 + patch_px), float(signal_e.mean()),
+                                direct_centre_ns, (r0, r1, c0, c1), float(signal_e.mean()),
                                 dark.mean(axis=0).reshape(n_freq, n_phase))
 
 
