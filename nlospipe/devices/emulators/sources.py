@@ -85,6 +85,23 @@ class _Source:
         return None
 
 
+    def _difference_e(self, index: int, frequency_mhz: float, delay_ns: float) -> np.ndarray:
+        """Mean tap difference (2, pixels) of the lit pixels at unit exposure, electrons."""
+        raise NotImplementedError
+
+    def means(self, frequency_mhz: float, delay_ns: float, shutter_us: float, illumination: bool) -> np.ndarray:
+        """Tap means for one sub-frame: ambient always, laser light and its correlation when lit."""
+        scale = shutter_us / self.reference_exposure_us
+        total = self.ambient * scale
+        diff = np.zeros((2,) + self.shape)
+        if illumination:
+            total = total + self.signal * scale
+            index = self.frequency_index(frequency_mhz)
+            if index is not None:
+                diff[:, self._rows, self._cols] = self._difference_e(index, frequency_mhz, delay_ns) * scale
+        return tap_means(total, diff)
+
+
 class SceneSource(_Source):
     """A rendered hidden scene; electrons per frame of ``reference_exposure_us`` (the rig's integration time)."""
 
@@ -115,16 +132,8 @@ class SceneSource(_Source):
             self._shifted[key] = binned[2 * index:2 * index + 2] @ self.rendered.transient.T.astype(np.float64)
         return self._shifted[key]
 
-    def means(self, frequency_mhz: float, delay_ns: float, shutter_us: float, illumination: bool) -> np.ndarray:
-        scale = shutter_us / self.reference_exposure_us
-        total = self.ambient * scale
-        diff = np.zeros((2,) + self.shape)
-        if illumination:
-            total = total + self.signal * scale
-            index = self.frequency_index(frequency_mhz)
-            if index is not None:
-                diff[:, self._rows, self._cols] = self.difference(index, delay_ns) * scale
-        return tap_means(total, diff)
+    def _difference_e(self, index: int, frequency_mhz: float, delay_ns: float) -> np.ndarray:
+        return self.difference(index, delay_ns)
 
 
 class CalibrationSource(_Source):
@@ -168,14 +177,6 @@ class CalibrationSource(_Source):
         """Arrival times of the patch pixels for the phase word's delay ``delay_ns``."""
         return self.patch.direct_ns + self.unwrapped_delay_ns(frequency_mhz, delay_ns)
 
-    def means(self, frequency_mhz: float, delay_ns: float, shutter_us: float, illumination: bool) -> np.ndarray:
-        scale = shutter_us / self.reference_exposure_us
-        total = self.ambient * scale
-        diff = np.zeros((2,) + self.shape)
-        if illumination:
-            total = total + self.signal * scale
-            index = self.frequency_index(frequency_mhz)
-            if index is not None:
-                c = self.correlation.sample(self.arrival_times_ns(frequency_mhz, delay_ns))[2 * index:2 * index + 2]
-                diff[:, self._rows, self._cols] = self.signal[self._rows, self._cols] * scale * c
-        return tap_means(total, diff)
+    def _difference_e(self, index: int, frequency_mhz: float, delay_ns: float) -> np.ndarray:
+        c = self.correlation.sample(self.arrival_times_ns(frequency_mhz, delay_ns))[2 * index:2 * index + 2]
+        return self.signal[self._rows, self._cols] * c
