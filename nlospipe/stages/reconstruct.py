@@ -32,7 +32,9 @@ class ReconstructSettings:
     ``max_memory_gb`` for the sparse matrix; ``whiten`` the relative regularisation ``r`` of the
     whitened joint data term (0: plain ``||C P v - h||``), see :func:`whitening`; ``crop_time``
     drops the time bins no path reaches and ``prune`` the voxels whose strongest geometry weight
-    is below that fraction of the grid's strongest (:func:`nlospipe.stages.model.support`)."""
+    is below that fraction of the grid's strongest (:func:`nlospipe.stages.model.support`);
+    ``time_blur_fwhm_ns`` (transient input only) models the time resolution of a pre-factored
+    transient as a Gaussian blur along time applied after P (:func:`time_blur_matrix`)."""
 
     voxel_size_m: float | None = None
     pixel_bin: int = 0
@@ -41,6 +43,7 @@ class ReconstructSettings:
     max_memory_gb: float = 8.0
     whiten: float = 3e-2
     crop_time: bool = False
+    time_blur_fwhm_ns: float = 0.0
     prune: float = 1e-3
 
 
@@ -58,6 +61,22 @@ class CorrelationLinop(Linop):
 
     def _adjoint(self, y):
         return y @ self.c
+
+
+def time_blur_matrix(time_ns: np.ndarray, fwhm_ns: float) -> np.ndarray:
+    """``G`` (T, T) with ``G[k, j]`` the share of bin ``j``'s content that a Gaussian blur of full width
+    at half maximum ``fwhm_ns`` moves into bin ``k`` (columns sum to 1, truncated at 4 sigma).
+
+    A recovered transient resolves time only to about the laser pulse (the i-step cannot undo the
+    correlation's limited bandwidth); P with the linear kernel assumes sharp arrivals. Applying
+    ``G`` after P, ``i ~ G P v``, matches the two at the cost of one (B, T) x (T, T) product,
+    instead of a Gaussian kernel inside P with about ten times the non-zeros.
+    """
+    t = np.asarray(time_ns, np.float64)
+    sigma = fwhm_ns / (2.0 * np.sqrt(2.0 * np.log(2.0)))
+    offset = t[:, None] - t[None, :]
+    g = np.where(np.abs(offset) <= 4 * sigma, np.exp(-0.5 * (offset / sigma) ** 2), 0.0)
+    return g / g.sum(axis=0, keepdims=True)
 
 
 def whitening(correlation: np.ndarray, relative: float) -> tuple[np.ndarray, np.ndarray]:
@@ -172,6 +191,10 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     # an empty patch (all pixels masked) gets zero weight: zero its data and its rows
     weights = (counts > 0).astype(np.float32)
     data_op: Linop = p_op
+    if correlation is None and settings.time_blur_fwhm_ns > 0:
+        data_op = Compose([CorrelationLinop(time_blur_matrix(time_ns, settings.time_blur_fwhm_ns), patches.count),
+                           p_op])
+        info["time_blur_fwhm_ns"] = settings.time_blur_fwhm_ns
     if correlation is not None:
         if settings.whiten > 0:
             correlation, w = whitening(correlation, settings.whiten)

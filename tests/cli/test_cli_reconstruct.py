@@ -178,3 +178,15 @@ def test_masked_pixels_of_a_transient_are_left_out(stores, tmp_path):
 
     problem = load_problem(copy, None, ReconstructSettings())
     assert problem.info["masked_pixels"] == n // 2
+
+
+def test_model_options_reach_the_volume_record(stores):
+    folder, paths = stores
+    volume = folder / "volume-options.zarr"
+    code, out = run("reconstruct", paths["transient"], "-o", volume, "--time-blur", "1.0", "--prune", "0.0",
+                    "--crop-time", "--whiten", "0.05", "--max-iter", "2", "--irl1-rounds", "1")
+    assert code == 0, out
+    model = open_store(volume).settings["model"]
+    assert model["time_blur_fwhm_ns"] == 1.0 and model["prune"] == 0.0 and model["crop_time"] is True
+    assert model["whiten"] == 0.05
+    assert open_store(volume).metadata["model"]["time_blur_fwhm_ns"] == 1.0
