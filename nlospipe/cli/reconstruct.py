@@ -26,8 +26,8 @@ def reconstruct(
     max_memory: float = typer.Option(8.0, "--max-memory", help="refuse a sparse P above this many GB"),
     crop_time: bool = typer.Option(False, "--crop-time/--full-window", help="drop time bins no path reaches (exact; measured: no faster, see docs/benchmarks.md)"),
     prune: float = typer.Option(1e-3, "--prune", help="drop voxels whose strongest g is below this fraction of the maximum"),
-    time_blur: float = typer.Option(0.0, "--time-blur", help="transient input: FWHM (ns) of a Gaussian time blur after P, "
-                                    "matching a pre-factored transient's resolution (0: none)"),
+    time_blur: float = typer.Option(None, "--time-blur", help="transient input: FWHM (ns) of a Gaussian time blur after P "
+                                    "(default: the laser pulse for a pre-factored transient, 0 for an exact one)"),
     whiten: float = typer.Option(3e-2, "--whiten", help="relative regularisation of the whitened C (capture input; 0: off)"),
     tv_weight: float = typer.Option(None, "--tv", help="lambda of the TV prior, relative to ||A^T b||_inf"),
     l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf"),
@@ -65,7 +65,7 @@ def reconstruct(
         raise SettingsError("--whiten must be >= 0")
     if not 0 <= prune < 1:
         raise SettingsError("--prune must be in [0, 1)")
-    if time_blur < 0:
+    if time_blur is not None and time_blur < 0:
         raise SettingsError("--time-blur must be >= 0 ns")
     settings = ReconstructSettings(voxel_size_m=voxel_size, pixel_bin=pixel_bin, kernel=kernel, operator=operator,
                                    max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,

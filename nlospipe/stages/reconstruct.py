@@ -34,7 +34,8 @@ class ReconstructSettings:
     drops the time bins no path reaches and ``prune`` the voxels whose strongest geometry weight
     is below that fraction of the grid's strongest (:func:`nlospipe.stages.model.support`);
     ``time_blur_fwhm_ns`` (transient input only) models the time resolution of a pre-factored
-    transient as a Gaussian blur along time applied after P (:func:`time_blur_matrix`)."""
+    transient as a Gaussian blur along time applied after P (:func:`time_blur_matrix`); None:
+    the rig's laser pulse width for a transient recovered by ``prefactor``, 0 for an exact one."""
 
     voxel_size_m: float | None = None
     pixel_bin: int = 0
@@ -43,7 +44,7 @@ class ReconstructSettings:
     max_memory_gb: float = 8.0
     whiten: float = 3e-2
     crop_time: bool = False
-    time_blur_fwhm_ns: float = 0.0
+    time_blur_fwhm_ns: float | None = None
     prune: float = 1e-3
 
 
@@ -191,10 +192,13 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     # an empty patch (all pixels masked) gets zero weight: zero its data and its rows
     weights = (counts > 0).astype(np.float32)
     data_op: Linop = p_op
-    if correlation is None and settings.time_blur_fwhm_ns > 0:
-        data_op = Compose([CorrelationLinop(time_blur_matrix(time_ns, settings.time_blur_fwhm_ns), patches.count),
-                           p_op])
-        info["time_blur_fwhm_ns"] = settings.time_blur_fwhm_ns
+    blur = settings.time_blur_fwhm_ns
+    if correlation is None and blur is None:
+        recovered = source.metadata.get("method", "exact") != "exact"
+        blur = rig.settings.laser.pulse_fwhm_ns if recovered else 0.0
+    if correlation is None and blur > 0:
+        data_op = Compose([CorrelationLinop(time_blur_matrix(time_ns, blur), patches.count), p_op])
+        info["time_blur_fwhm_ns"] = blur
     if correlation is not None:
         if settings.whiten > 0:
             correlation, w = whitening(correlation, settings.whiten)
