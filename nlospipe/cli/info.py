@@ -19,7 +19,9 @@ def info(
     """Print a readable summary of STORE and validate it (kind, schema, arrays, content checksum)."""
     from rich.table import Table
 
-    from nlospipe.cli.display import console
+    from rich.console import Console
+
+    console = Console(highlight=False)  # the summary is the command's output: stdout, so it can be piped
     from nlospipe.stores.store import open_store
 
     opened = open_store(store, verify=not quick, allow_partial=True)
