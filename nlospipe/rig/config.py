@@ -8,7 +8,6 @@ Times are nanoseconds, frequencies MHz. See ``docs/rig.md`` for every key.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -212,7 +211,3 @@ def load_rig(path: str | Path) -> Rig:
     path = Path(path)
     return Rig(load_toml_dataclass(RigSettings, path, "rig file"), path.parent)
 
-
-def replace(settings, **changes):
-    """``dataclasses.replace`` re-exported for callers that tweak a rig in code."""
-    return dataclasses.replace(settings, **changes)
