@@ -55,6 +55,7 @@ from scipy.special import erf
 
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.solvers.linop import Linop, MatrixLinop
+from nlospipe.transport.kernels import CsrKernel
 
 
 KERNELS = ("linear", "gaussian")
@@ -481,6 +482,9 @@ class SparseTransport(MatrixLinop):
         ready matrix from :func:`build_sparse`, which then needs ``oshape`` and ``ishape``.
     chunk_pixels, progress
         Passed to :func:`build_sparse`.
+
+    Forward and adjoint run :class:`~nlospipe.transport.kernels.CsrKernel` (numba, all
+    threads, float32 accumulation) on ``matrix`` and on the CSR matrix of its transpose.
     """
 
     def __init__(self, geom_or_matrix, oshape=None, ishape=None, chunk_pixels: int | None = None,
@@ -496,12 +500,14 @@ class SparseTransport(MatrixLinop):
                 raise ValueError("SparseTransport(matrix) needs oshape=(N, T) and ishape=(nz, ny, nx)")
         super().__init__(matrix.astype(np.float32, copy=False), oshape=oshape, ishape=ishape,
                          dtype=np.float32)
+        self._kernel = CsrKernel(self.matrix)
+        self._kernel_t = CsrKernel(self._matrix_t)
 
     def _forward(self, x):
-        return np.asarray(self.matrix @ x.ravel().astype(np.float32, copy=False), dtype=np.float32)
+        return self._kernel.matvec(x)
 
     def _adjoint(self, y):
-        return np.asarray(self._matrix_t @ y.ravel().astype(np.float32, copy=False), dtype=np.float32)
+        return self._kernel_t.matvec(y)
 
 
 # --------------------------------------------------------------------------------------
