@@ -15,9 +15,10 @@ mkdir -p "$RUN"
 "$NLOSPIPE" reconstruct "$RUN/capture.zarr" --calibration "$RUN/calib.zarr" -o "$RUN/volume.zarr" --overwrite
 "$NLOSPIPE" render "$RUN/volume.zarr" -o "$RUN/figures" --overwrite
 "$NLOSPIPE" evaluate "$RUN/volume.zarr" --truth "$RUN/capture.zarr"
-# pre-factored: recover the transient first, then ||P v - i|| (faster solve; less accurate, see docs/benchmarks.md)
+# pre-factored: recover the transient first (Tikhonov), then ||L (A P v - i)|| with A the i-step's stored
+# time response and L the metric of its noise (docs/reconstruct.md); compared with the joint volume above
 "$NLOSPIPE" prefactor "$RUN/capture.zarr" --calibration "$RUN/calib.zarr" -o "$RUN/transient.zarr" --method tikhonov --overwrite
 "$NLOSPIPE" reconstruct "$RUN/transient.zarr" -o "$RUN/volume-prefactored.zarr" --overwrite
 "$NLOSPIPE" render "$RUN/volume-prefactored.zarr" -o "$RUN/figures-prefactored" --overwrite
-"$NLOSPIPE" evaluate "$RUN/volume-prefactored.zarr" --truth "$RUN/capture.zarr"
+"$NLOSPIPE" evaluate "$RUN/volume-prefactored.zarr" --truth "$RUN/capture.zarr" --against "$RUN/volume.zarr"
 echo "figures in $RUN/figures and $RUN/figures-prefactored"

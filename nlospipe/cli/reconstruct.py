@@ -26,8 +26,18 @@ def reconstruct(
     max_memory: float = typer.Option(8.0, "--max-memory", help="refuse a sparse P above this many GB"),
     crop_time: bool = typer.Option(False, "--crop-time/--full-window", help="drop time bins no path reaches (exact; measured: no faster, see docs/benchmarks.md)"),
     prune: float = typer.Option(1e-3, "--prune", help="drop voxels whose strongest g is below this fraction of the maximum"),
-    time_blur: float = typer.Option(None, "--time-blur", help="transient input: FWHM (ns) of a Gaussian time blur after P "
-                                    "(default: the laser pulse for a pre-factored transient, 0 for an exact one)"),
+    coarse_to_fine: int = typer.Option(0, "--coarse-to-fine", help="N > 1: first solve with voxels N times the edge, "
+                                       "then model only the fine voxels within 1.5 coarse voxels in depth of the "
+                                       "coarse surface in the columns it detects; 1: off (whole grid); 0: auto, 2 "
+                                       "for voxel edges up to 2.5 cm, else off (measured, docs/benchmarks.md). "
+                                       "A surface the coarse solve misses is lost (docs/reconstruct.md)"),
+    time_model: str = typer.Option("auto", "--time-model", help="transient input: how the recovered transient's time "
+                                   "resolution is modelled after P: weighted (the i-step's time response A, fitted "
+                                   "in the metric of the transient's noise; linear i-steps), response (A, unweighted), "
+                                   "blur (Gaussian, --time-blur), none, or auto (weighted, else response, else blur "
+                                   "for recovered and none for exact transients)"),
+    time_blur: float = typer.Option(None, "--time-blur", help="transient input: FWHM (ns) of the Gaussian time blur "
+                                    "after P; implies --time-model blur under auto (default width: the laser pulse)"),
     whiten: float = typer.Option(3e-2, "--whiten", help="relative regularisation of the whitened C (capture input; 0: off)"),
     tv_weight: float = typer.Option(None, "--tv", help="lambda of the TV prior, relative to ||A^T b||_inf"),
     l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf"),
@@ -65,11 +75,13 @@ def reconstruct(
         raise SettingsError("--whiten must be >= 0")
     if not 0 <= prune < 1:
         raise SettingsError("--prune must be in [0, 1)")
+    if not 0 <= coarse_to_fine <= 8:
+        raise SettingsError("--coarse-to-fine must be 0 (auto), 1 (off) or a factor up to 8")
     if time_blur is not None and time_blur < 0:
         raise SettingsError("--time-blur must be >= 0 ns")
     settings = ReconstructSettings(voxel_size_m=voxel_size, pixel_bin=pixel_bin, kernel=kernel, operator=operator,
                                    max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
-                                   time_blur_fwhm_ns=time_blur)
+                                   time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress())
     console.print(f"wrote volume store {path}")
 
@@ -96,6 +108,8 @@ def evaluate(
     truth: Path = typer.Option(..., "--truth", help="simulated capture or transient store with ground truth"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
     as_json: bool = typer.Option(False, "--json", help="print the metrics as one JSON object"),
+    against: Path = typer.Option(None, "--against", help="another volume store on the same grid (e.g. the joint "
+                                 "reconstruction): also report the median depth difference (m) where both detect"),
 ):
     """Compare a volume with the ground truth: depth error (m), detection, edges, albedo."""
     from rich.table import Table
@@ -104,7 +118,7 @@ def evaluate(
     from nlospipe.stages.evaluate import evaluate as run
     from nlospipe.stages.surface import DEFAULT_THRESHOLD
 
-    metrics = run(volume, truth, DEFAULT_THRESHOLD if threshold is None else threshold)
+    metrics = run(volume, truth, DEFAULT_THRESHOLD if threshold is None else threshold, against)
     if as_json:
         typer.echo(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}))
         return

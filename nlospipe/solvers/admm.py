@@ -249,7 +249,8 @@ class HeightFieldADMM:
 
 
 def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSettings(), callback=None,
-               rng_seed: int = 0, column_norms: np.ndarray | None = None) -> ADMMResult:
+               rng_seed: int = 0, column_norms: np.ndarray | None = None,
+               column_norm_max: float | None = None) -> ADMMResult:
     """IRL1 rounds of :class:`HeightFieldADMM` on ``||A v - b||^2`` (Eq. 17); returns v in the units of ``A``.
 
     ``callback(record)`` is called after every iteration with an :class:`IterationRecord`.
@@ -257,6 +258,8 @@ def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSe
     a plain L1 penalty would suppress voxels the data barely sees (far from the wall, at grazing
     angles: ``g`` falls as 1/r^4) in favour of near ones; weighting by the column norm makes the
     penalty act on each voxel's contribution to the data instead of on its albedo.
+    ``column_norm_max`` replaces ``max_j ||A e_j||`` in that ratio when larger: a problem restricted
+    to part of a grid passes the whole grid's, so its L1 weights stay those of the whole problem.
     """
     data = np.asarray(data, np.float32)
     if not np.all(np.isfinite(data)):
@@ -277,7 +280,8 @@ def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSe
     if column_norms is not None:
         norms = np.asarray(column_norms, np.float64).reshape(shape)
         if norms.max() > 0:
-            base = (norms / norms.max()).astype(np.float32)
+            reference = norms.max() if column_norm_max is None else max(float(column_norm_max), norms.max())
+            base = (norms / reference).astype(np.float32)
             support = norms > 0
             base[~support] = 1.0
     weights = base.copy()

@@ -95,8 +95,32 @@ def truth_for(truth_store, grid: VoxelGrid) -> dict[str, np.ndarray]:
     return ground_truth(surfaces, grid, settings.get("seed", 0))
 
 
-def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float = DEFAULT_THRESHOLD) -> dict:
-    """Metrics of a volume store against the ``truth/`` group of a capture or transient store."""
+def agreement(volume: np.ndarray, reference: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray | None = None,
+              threshold: float = DEFAULT_THRESHOLD) -> dict:
+    """How closely two volumes on one grid agree in depth (e.g. pre-factored against joint).
+
+    Over the columns where both detect a surface: their count ``agreement_columns`` and the median
+    and 90th percentile of ``|peak_depth - reference peak_depth|`` (metres). With the truth, the
+    same median over those of them that hold a true surface (``agreement_surface_*``), so columns
+    where both volumes show only noise do not decide the number.
+    """
+    a, b = surface_maps(volume, grid, threshold), surface_maps(reference, grid, threshold)
+    both = a.detected & b.detected
+    gap = np.abs(a.peak_depth_m - b.peak_depth_m)
+    out: dict = {"agreement_columns": int(both.sum()), "reference_detected_columns": int(b.detected.sum())}
+    out["agreement_median_m"] = float(np.median(gap[both])) if both.any() else math.nan
+    out["agreement_p90_m"] = float(np.percentile(gap[both], 90)) if both.any() else math.nan
+    if truth_depth is not None:
+        surface = both & np.isfinite(truth_depth)
+        out["agreement_surface_columns"] = int(surface.sum())
+        out["agreement_surface_median_m"] = float(np.median(gap[surface])) if surface.any() else math.nan
+    return out
+
+
+def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float = DEFAULT_THRESHOLD,
+             against: str | Path | None = None) -> dict:
+    """Metrics of a volume store against the ``truth/`` group of a capture or transient store
+    (and, with ``against``, its depth agreement with another volume store on the same grid)."""
     volume_store = open_store(volume_path, "volume")
     truth_store = open_store(truth_path, ("capture", "transient"))
     if not truth_store.has("truth/depth_m"):
@@ -105,6 +129,12 @@ def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float =
     truth = truth_for(truth_store, grid)
     metrics = compare(volume_store.array("volume"), grid, truth["depth_m"], truth["albedo"], truth["coverage"],
                       threshold)
+    if against is not None:
+        reference = open_store(against, "volume")
+        if reference.metadata.get("grid") != volume_store.metadata.get("grid"):
+            raise NlosError(f"{str(against)!r} is on another voxel grid than {str(volume_path)!r}; "
+                            f"reconstruct both with the same --voxel-size to compare them")
+        metrics |= agreement(volume_store.array("volume"), reference.array("volume"), grid, truth["depth_m"], threshold)
     metrics["scene"] = truth_store.settings.get("scene")
     metrics["seconds_solve"] = volume_store.metadata.get("seconds_solve")
     metrics["seconds_model"] = volume_store.metadata.get("seconds_model")

@@ -140,27 +140,121 @@ def load_inputs(capture, calibration, geometry: str = "auto") -> PrefactorInput:
                           points, normals, source)
 
 
+@dataclass
+class RecoveryModel:
+    """How the transients were recovered, for ``reconstruct``: the time response ``response`` ``A``
+    (T, T), ``E[i] ~ A i_true``, and for a linear method its noise gain ``noise_gain``
+    ``N = R R^T`` (T, T), ``R`` (T, M) the map from measurements to transients, so white
+    measurement noise of variance ``sigma^2`` (DN^2) gives the transient noise covariance
+    ``sigma^2 N``. ``noise_gain`` is None for heide2013 (not linear)."""
+
+    response: np.ndarray
+    noise_gain: np.ndarray | None = None
+
+
 def run_method(data: PrefactorInput, settings: PrefactorSettings, progress=QUIET):
-    """Solve the usable pixels with the chosen method; returns the :class:`IStepResult` (usable rows only)."""
+    """Solve the usable pixels with the chosen method.
+
+    Returns ``(result, model)``: the :class:`IStepResult` (usable rows only) and the
+    :class:`RecoveryModel` (None where the method recovered nothing).
+    """
     usable = ~data.masked
     h = data.measurements[usable]
     sd = None if data.noise_std is None else data.noise_std[usable]
+    c = data.correlation
     if settings.method == "tikhonov":
         from nlospipe.solvers.istep.tikhonov import tikhonov
 
-        return tikhonov(data.correlation, h, settings.tikhonov_lambda, settings.tikhonov_rule, sd)
+        result = tikhonov(c, h, settings.tikhonov_lambda, settings.tikhonov_rule, sd)
+        rel = result.info.get("rel_lambda")
+        if rel is None or not np.isfinite(rel):
+            return result, None
+        return result, linear_recovery(lambda m: tikhonov(c, m, rel).transient, c)
     if settings.method == "lin2014":
         from nlospipe.solvers.istep.lin2014 import lin2014
 
-        return lin2014(data.correlation, h, data.frequencies_mhz, data.n_phases, data.time_ns,
-                       settings.kaiser_beta, sd)
-    from nlospipe.solvers.istep.heide2013 import heide2013
+        def solve(measurements, noise_std):
+            return lin2014(c, measurements, data.frequencies_mhz, data.n_phases, data.time_ns, settings.kaiser_beta,
+                           noise_std)
 
+        return solve(h, sd), linear_recovery(lambda m: solve(m, None).transient, c)
+    return _heide2013_with_probes(data, h, sd, settings, progress)
+
+
+def linear_recovery(recover, correlation: np.ndarray) -> RecoveryModel | None:
+    r"""The :class:`RecoveryModel` of a linear method ``recover`` ((n, M) measurements -> (n, T)).
+
+    ``R`` (T, M) is read off by recovering the M unit measurements, ``R = recover(I_M)^T``; then
+    ``A = R C`` (what the method makes of one arrival in each bin) and ``N = R R^T``. Exact for a
+    linear method; None when ``R`` is zero or not finite.
+    """
+    c = np.asarray(correlation, np.float64)
+    r = np.asarray(recover(np.eye(c.shape[0])), np.float64).T
+    if not np.all(np.isfinite(r)) or not np.any(r):
+        return None
+    return RecoveryModel(r @ c, r @ r.T)
+
+
+def time_response(transients: np.ndarray, amplitude: float) -> np.ndarray | None:
+    r"""The i-step's time response ``A`` (T, T) from its answers to impulse probes.
+
+    Probe ``t`` is the noise-free measurement of one arrival of ``amplitude`` electrons in bin
+    ``t``, ``h_t = amplitude C e_t``; ``transients[t]`` is what the method recovered from it, so
+
+    .. math:: A_{k t} = \frac{\hat i_t[k]}{\text{amplitude}}, \qquad
+              \mathbb{E}[\hat i] \approx A\, i_\mathrm{true}.
+
+    Used for heide2013 (non-negativity and Huber priors), where it is the response at one
+    amplitude, a linearisation; for the linear methods :func:`linear_recovery` gives ``A = R C``
+    exactly. Returns None when the response is zero or not finite (nothing recovered).
+    """
+    a = np.asarray(transients, np.float64).T / amplitude
+    if not np.all(np.isfinite(a)) or not np.any(a):
+        return None
+    return a
+
+
+def _heide2013_with_probes(data: PrefactorInput, h: np.ndarray, sd: np.ndarray | None, settings: PrefactorSettings,
+                           progress):
+    """heide2013 on the usable pixels plus one isolated probe pixel per time bin (see :func:`time_response`).
+
+    The probes join the same solve so they share its scale normalisation and noise level; they sit
+    below the image, two rows apart, so the spatial prior couples none of them to anything. Their
+    amplitude is the typical transient peak (the 99th percentile of the Tikhonov estimate's
+    per-pixel maxima, the scale the solver normalises by), their noise level the median of the
+    pixels'. The reported residuals are recomputed over the real pixels only.
+    """
+    from nlospipe.solvers.istep import residual_stats
+    from nlospipe.solvers.istep.heide2013 import heide2013
+    from nlospipe.solvers.istep.tikhonov import tikhonov
+
+    c = data.correlation
+    usable = ~data.masked
+    n, n_bins = h.shape[0], c.shape[1]
+    peaks = np.maximum(tikhonov(c, h, noise_std=sd).transient, 0.0).max(axis=1) if n else np.zeros(0)
+    amplitude = float(np.percentile(peaks, 99)) if n else 0.0
+    index = data.pixel_index[usable]
+    with_probes = amplitude > 0 and np.isfinite(amplitude)
+    if with_probes:
+        below = int(data.pixel_index[:, 0].max()) + 2
+        probe_index = np.stack([below + 2 * np.arange(n_bins), np.zeros(n_bins, np.int64)], axis=1)
+        index = np.concatenate([index, probe_index.astype(index.dtype)])
+        h = np.concatenate([h, amplitude * c.T])
+        if sd is not None:
+            sd = np.concatenate([sd, np.broadcast_to(np.median(sd, axis=0), (n_bins, sd.shape[1]))])
     with progress.task("heide2013 i-step (primal-dual)", total=settings.heide.iterations) as advance:
         def show(record):
             advance(1, status=f"r {record.primal_residual:.2e} s {record.dual_residual:.2e}")
 
-        return heide2013(data.correlation, h, data.pixel_index[usable], settings.heide, sd, show)
+        result = heide2013(c, h, index, settings.heide, sd, show)
+    if not with_probes:
+        return result, None
+    response = time_response(result.transient[n:], amplitude)
+    result.transient = result.transient[:n]
+    result.relative_residual, result.chi2 = residual_stats(c, h[:n], result.transient,
+                                                           None if sd is None else sd[:n])
+    result.info["probe_amplitude"] = amplitude
+    return result, None if response is None else RecoveryModel(response)
 
 
 def prefactor(input_path: str | Path, output: str | Path, calibration_path: str | Path | None,
@@ -181,7 +275,7 @@ def prefactor(input_path: str | Path, output: str | Path, calibration_path: str 
         detail = ", ".join(f"{count} {why}" for why, count in data.reasons.items() if count)
         progress.note(f"masked {n_masked} of {len(data.masked)} pixels ({detail}); their transient is 0")
     t_load = time.perf_counter() - t0
-    result = run_method(data, settings, progress)
+    result, recovery = run_method(data, settings, progress)
     transient = np.zeros((len(data.masked), data.correlation.shape[1]), np.float32)
     values = np.nan_to_num(result.transient, nan=0.0, posinf=0.0, neginf=0.0)
     transient[~data.masked] = values
@@ -210,6 +304,7 @@ def prefactor(input_path: str | Path, output: str | Path, calibration_path: str 
         "geometry": data.geometry_source,
         "solver": result.info,
         "frames": capture.metadata.get("frames"),
+        "correlation_norm": float(np.linalg.norm(data.correlation, 2)),
     }
     with create_store(output, "transient", rig=capture.rig, settings=asdict(settings), inputs=[capture, calibration],
                       metadata=metadata, overwrite=overwrite, extra_specs=OPTIONAL_ARRAYS["transient"]) as out:
@@ -219,6 +314,10 @@ def prefactor(input_path: str | Path, output: str | Path, calibration_path: str 
         out.put("wall_normals", data.wall_normals)
         out.put("pixel_index", data.pixel_index)
         out.put("masked", data.masked)
+        if recovery is not None:
+            out.put("resolution", recovery.response)
+            if recovery.noise_gain is not None:
+                out.put("noise_gain", recovery.noise_gain)
         for name in TRUTH_ARRAYS:
             if capture.has(name):
                 out.put(name, capture.array(name))

@@ -9,20 +9,24 @@ from __future__ import annotations
 
 import resource
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
-from nlospipe.errors import NlosError, StoreError
+from nlospipe.errors import NlosError, SettingsError, StoreError
 from nlospipe.grid import VoxelGrid
 from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig, rig_from_dict
 from nlospipe.rig.geometry import volume_grid
 from nlospipe.solvers.admm import ADMMSettings, solve_irl1
 from nlospipe.solvers.linop import Compose, Linop
-from nlospipe.stages import model
+from nlospipe.stages import model, refine
+from nlospipe.stages.refine import Refinement
 from nlospipe.stores.store import Store, check_output_path, create_store, open_store
+
+
+TIME_MODELS = ("auto", "weighted", "response", "blur", "none")
 
 
 @dataclass(frozen=True)
@@ -33,9 +37,14 @@ class ReconstructSettings:
     whitened joint data term (0: plain ``||C P v - h||``), see :func:`whitening`; ``crop_time``
     drops the time bins no path reaches and ``prune`` the voxels whose strongest geometry weight
     is below that fraction of the grid's strongest (:func:`nlospipe.stages.model.support`);
-    ``time_blur_fwhm_ns`` (transient input only) models the time resolution of a pre-factored
-    transient as a Gaussian blur along time applied after P (:func:`time_blur_matrix`); None:
-    the rig's laser pulse width for a transient recovered by ``prefactor``, 0 for an exact one."""
+    ``time_model`` (transient input only) says how the time resolution of a pre-factored transient
+    is modelled after P (:func:`transient_time_model`): ``auto``, ``weighted`` (``response`` in
+    the metric of the transient's noise covariance), ``response`` (the i-step's measured time
+    response ``A`` stored by ``prefactor``, ``i ~ A P v``), ``blur`` (a Gaussian of
+    FWHM ``time_blur_fwhm_ns``, :func:`time_blur_matrix`; None: the rig's laser pulse width) or
+    ``none`` (``i ~ P v``); ``coarse_factor`` N > 1 first solves at N times the voxel edge and then
+    models only the fine voxels near the coarse surface (:func:`coarse_to_fine`); 1: off; 0: auto
+    (2 for voxel edges up to 2.5 cm, else off: :func:`nlospipe.stages.refine.auto_coarse_factor`)."""
 
     voxel_size_m: float | None = None
     pixel_bin: int = 0
@@ -46,6 +55,15 @@ class ReconstructSettings:
     crop_time: bool = False
     time_blur_fwhm_ns: float | None = None
     prune: float = 1e-3
+    time_model: str = "auto"
+    coarse_factor: int = 0
+
+    def __post_init__(self):
+        if not (isinstance(self.coarse_factor, int) and 0 <= self.coarse_factor <= 8):
+            raise SettingsError(f"coarse factor must be an integer from 0 (auto), 1 (off) to 8, "
+                                f"got {self.coarse_factor!r}")
+        if self.time_model not in TIME_MODELS:
+            raise SettingsError(f"time model must be one of {', '.join(TIME_MODELS)}, got {self.time_model!r}")
 
 
 class CorrelationLinop(Linop):
@@ -98,6 +116,84 @@ def whitening(correlation: np.ndarray, relative: float) -> tuple[np.ndarray, np.
     return (s * w)[:, None] * vt, w[:, None] * u.T
 
 
+@dataclass(frozen=True)
+class TimeModel:
+    """A transient's time model: ``i_fit ~ after_p (P v)`` against ``i_fit = on_data i``.
+
+    ``after_p`` (R, T_kept) is applied to P's output (None: identity); ``on_data`` (R, T) maps
+    the store's transient to the fitted data (None: keep the kept bins ``i[:, bins]``).
+    """
+
+    name: str
+    after_p: np.ndarray | None = None
+    on_data: np.ndarray | None = None
+
+
+def transient_time_model(source: Store, settings: ReconstructSettings, rig: Rig, time_ns: np.ndarray,
+                         bins: slice) -> TimeModel:
+    r"""How a transient store's time resolution (and noise) enter the model.
+
+    ``auto`` picks, in order: ``blur`` when ``time_blur_fwhm_ns`` is given; ``weighted`` when the
+    store holds the i-step's time response and noise gain (``prefactor`` with a linear method)
+    and ``whiten > 0``; ``response`` when it holds the response only (heide2013); ``blur`` at the
+    rig's pulse width for other recovered transients; ``none`` for exact ones.
+
+    ``weighted`` fits ``L (A P v - i)`` with ``L^T L = (N + A A^T / delta)^+``: ``N = R R^T`` the
+    transient's noise covariance per unit white measurement noise and ``A A^T / delta`` a prior
+    covariance ``I / delta`` on the true transient, ``delta = (whiten s_1)^2`` with ``s_1`` the
+    largest singular value of C (store metadata ``correlation_norm``). For Tikhonov,
+    ``R = V diag(s / (s^2 + lambda^2)) U^T`` and ``A = R C``, the eigenvalues of ``L A`` come out
+    as ``sqrt(delta) s / sqrt(s^2 + delta)``: the same data term as the whitened joint
+    ``||W (C P v - h)||`` up to one constant factor (docs/reconstruct.md), whatever ``lambda`` was.
+    ``time_ns`` are the kept bins, ``bins`` the slice of the store's bins they are.
+    """
+    name = settings.time_model
+    recovered = source.metadata.get("method", "exact") != "exact"
+    if name == "auto":
+        if settings.time_blur_fwhm_ns is not None:
+            name = "blur"
+        elif source.has("resolution") and source.has("noise_gain") and settings.whiten > 0:
+            name = "weighted"
+        elif source.has("resolution"):
+            name = "response"
+        else:
+            name = "blur" if recovered else "none"
+    if name in ("response", "weighted"):
+        if not source.has("resolution"):
+            raise NlosError(f"{str(source.path)!r} holds no time response (array 'resolution'); pre-factor it again "
+                            f"with this version of nlospipe, or use --time-model blur")
+        response = source.array("resolution")
+        if name == "response":
+            return TimeModel(name, response[bins, bins])
+        if not source.has("noise_gain") or "correlation_norm" not in source.metadata:
+            raise NlosError(f"{str(source.path)!r} holds no noise gain (its i-step, "
+                            f"{source.metadata.get('method')!r}, is not linear); use --time-model response")
+        if settings.whiten <= 0:
+            raise SettingsError("--time-model weighted needs --whiten > 0 (its prior level)")
+        metric = transient_metric(source.array("noise_gain"), response,
+                                  (settings.whiten * float(source.metadata["correlation_norm"])) ** 2)
+        return TimeModel(name, metric @ response[:, bins], metric)
+    if name == "blur":
+        fwhm = settings.time_blur_fwhm_ns
+        fwhm = rig.settings.laser.pulse_fwhm_ns if fwhm is None else fwhm
+        return TimeModel(name, time_blur_matrix(time_ns, fwhm) if fwhm > 0 else None)
+    return TimeModel(name)
+
+
+def transient_metric(noise_gain: np.ndarray, response: np.ndarray, delta: float) -> np.ndarray:
+    """``L`` (r, T) with ``L^T L = (N + A A^T / delta)^+`` (:func:`transient_time_model`), r its rank.
+
+    Through the eigendecomposition ``Q diag(mu) Q^T`` of the symmetric ``N + A A^T / delta``:
+    ``L = diag(mu^(-1/2)) Q^T`` over the eigenvalues above ``1e-12`` of the largest (the rest
+    are directions neither the data nor the prior reach).
+    """
+    cov = np.asarray(noise_gain, np.float64) + (response @ response.T) / delta
+    cov = 0.5 * (cov + cov.T)
+    mu, q = np.linalg.eigh(cov)
+    keep = mu > mu.max() * 1e-12
+    return (q[:, keep] / np.sqrt(mu[keep])).T
+
+
 @dataclass
 class Problem:
     """Everything the solver needs: operator ``A`` (volume -> data), ``data``, and where it came from."""
@@ -127,8 +223,12 @@ def _check_same_rig(a: Store, b: Store) -> None:
 
 
 def load_problem(input_path: str | Path, calibration_path: str | Path | None, settings: ReconstructSettings,
-                 progress=QUIET) -> Problem:
-    """Open the input store(s), bin pixels into wall patches and set up ``P`` (or ``C P``)."""
+                 progress=QUIET, active: np.ndarray | None = None) -> Problem:
+    """Open the input store(s), bin pixels into wall patches and set up ``P`` (or ``C P``).
+
+    ``active`` (the grid's shape, bool), when given, restricts ``P`` to those voxels (intersected
+    with the pruning support); such a data-dependent ``P`` (coarse-to-fine, :func:`coarse_to_fine`)
+    is not cached."""
     source = open_store(input_path, ("transient", "capture"))
     rig = rig_of(source)
     grid = volume_grid(rig, settings.voxel_size_m)
@@ -183,22 +283,28 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     time_ns = np.asarray(time_ns)[reach.bins]
     if correlation is not None:
         correlation = correlation[:, reach.bins]
-    else:
-        data = data[:, reach.bins]
-    geom = model.transport_geometry(rig, patches, grid, time_ns, settings.kernel, reach.active)
-    cache = Path(input_path).resolve().parent / "operators" if settings.operator == "sparse" else None
+    voxels = reach.active if active is None else (active if reach.active is None else active & reach.active)
+    geom = model.transport_geometry(rig, patches, grid, time_ns, settings.kernel, voxels)
+    cache = (Path(input_path).resolve().parent / "operators" if settings.operator == "sparse" and active is None
+             else None)
     p_op, op_info = model.build_operator(geom, settings.operator, cache, settings.max_memory_gb, progress)
     info["operator"] = op_info
     # an empty patch (all pixels masked) gets zero weight: zero its data and its rows
     weights = (counts > 0).astype(np.float32)
     data_op: Linop = p_op
-    blur = settings.time_blur_fwhm_ns
-    if correlation is None and blur is None:
-        recovered = source.metadata.get("method", "exact") != "exact"
-        blur = rig.settings.laser.pulse_fwhm_ns if recovered else 0.0
-    if correlation is None and blur > 0:
-        data_op = Compose([CorrelationLinop(time_blur_matrix(time_ns, blur), patches.count), p_op])
-        info["time_blur_fwhm_ns"] = blur
+    if correlation is None:
+        time_model = transient_time_model(source, settings, rig, time_ns, reach.bins)
+        info["time_model"] = time_model.name
+        if time_model.name == "blur":
+            fwhm = settings.time_blur_fwhm_ns
+            info["time_blur_fwhm_ns"] = rig.settings.laser.pulse_fwhm_ns if fwhm is None else fwhm
+        if time_model.after_p is not None:
+            data_op = Compose([CorrelationLinop(time_model.after_p, patches.count), p_op])
+        data = data[:, reach.bins] if time_model.on_data is None else data @ time_model.on_data.T
+        info["time_model_rank"] = int(data.shape[1])
+    elif settings.time_model != "auto":
+        raise SettingsError(f"--time-model {settings.time_model} applies to transient input only; "
+                            f"{str(input_path)!r} is a capture (its model is C P)")
     if correlation is not None:
         if settings.whiten > 0:
             correlation, w = whitening(correlation, settings.whiten)
@@ -213,13 +319,67 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     return Problem(rig, grid, data_op, data.astype(np.float32), patches, inputs, info, model.column_norms(p_op))
 
 
+@dataclass
+class CoarseStage:
+    """What the coarse solve of coarse-to-fine hands the fine one: the fine voxels to model (and the
+    coarse surface for the columns it leaves out), the whole fine grid's largest column norm
+    ``||P e_j||`` for the L1 weighting, and a record for the volume store's metadata."""
+
+    refinement: Refinement
+    column_norm_max: float
+    record: dict
+
+
+def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, settings: ReconstructSettings,
+                   solver: ADMMSettings = ADMMSettings(), progress=QUIET) -> CoarseStage | None:
+    """The coarse stage of coarse-to-fine, or None when ``settings.coarse_factor`` is (or, at 0, resolves
+    to) 1 (:func:`nlospipe.stages.refine.auto_coarse_factor`).
+
+    Solves at ``f = coarse_factor`` times the voxel edge with the same wall patches (``pixel_bin``
+    0: the fine grid's automatic bin), model and solver settings, then chooses the fine voxels near
+    the coarse surface (:func:`nlospipe.stages.refine.refinement`). The solver's L1 weights are
+    relative to the largest column norm of the grid; the fine problem sees only part of its grid,
+    so the whole fine grid's is estimated as the coarse grid's over ``f^2``: a column of P carries
+    the voxel face area ``dx dy`` (``docs/reconstruct.md``), and with the same patches the rest of it
+    changes little between a coarse voxel and the fine voxels inside it (on the paper rig the
+    estimate was 266 against 275 measured on the whole 2.5 cm grid).
+    """
+    t0 = time.perf_counter()
+    rig = rig_of(open_store(input_path, ("transient", "capture")))
+    fine = volume_grid(rig, settings.voxel_size_m)
+    factor = settings.coarse_factor or refine.auto_coarse_factor(fine.voxel_size[0])
+    if factor == 1:
+        return None
+    coarse_edge = factor * fine.voxel_size[0]
+    pixel_bin = settings.pixel_bin or model.auto_bin(rig, fine.voxel_size[0])
+    problem = load_problem(input_path, calibration_path,
+                           replace(settings, voxel_size_m=coarse_edge, pixel_bin=pixel_bin, coarse_factor=1), progress)
+    with progress.task(f"coarse solve ({coarse_edge * 100:g} cm voxels)", total=solver.irl1_rounds * solver.max_iter) as advance:
+        result = solve_irl1(problem.data_op, problem.data, solver, callback=lambda record: advance(1),
+                            column_norms=problem.column_norms)
+    refined = refine.refinement(result.volume, problem.grid, fine)
+    norm_max = float(problem.column_norms.max()) / factor**2
+    record = {"coarse_factor": factor, "grid": problem.grid.to_dict(), "pixel_bin": pixel_bin,
+              "iterations": len(result.history), "converged_rounds": [bool(c) for c in result.converged_rounds],
+              **refined.summary(), "column_norm_max": norm_max, "seconds": time.perf_counter() - t0}
+    progress.note(f"coarse-to-fine: {record['seed_columns']} coarse columns of {coarse_edge * 100:g} cm reached "
+                  f"{refined.threshold:g}; modelling {refined.active_voxels} of {fine.size} fine voxels")
+    if refined.active_voxels == 0:
+        progress.note("coarse-to-fine: the coarse solve found no surface, so nothing is refined and the volume holds "
+                      "only the coarse one (--coarse-to-fine 1 solves the whole grid)")
+    return CoarseStage(refined, norm_max, record)
+
+
 def reconstruct(input_path: str | Path, output: str | Path, calibration_path: str | Path | None = None,
                 settings: ReconstructSettings = ReconstructSettings(), solver: ADMMSettings = ADMMSettings(),
                 overwrite: bool = False, progress=QUIET) -> Path:
-    """Reconstruct a volume store from a transient store, or a capture plus a calibration store."""
+    """Reconstruct a volume store from a transient store, or a capture plus a calibration store
+    (after the coarse stage of :func:`coarse_to_fine` when ``settings.coarse_factor`` asks for one)."""
     output = check_output_path(output, overwrite)
+    coarse = coarse_to_fine(input_path, calibration_path, settings, solver, progress)
     t0 = time.perf_counter()
-    problem = load_problem(input_path, calibration_path, settings, progress)
+    problem = load_problem(input_path, calibration_path, settings, progress,
+                           active=None if coarse is None else coarse.refinement.active)
     t_model = time.perf_counter() - t0
     total = solver.irl1_rounds * solver.max_iter
     with progress.task("ADMM + IRL1", total=total) as advance:
@@ -227,7 +387,9 @@ def reconstruct(input_path: str | Path, output: str | Path, calibration_path: st
             advance(1, status=f"round {record.round + 1} it {record.iteration} obj {record.objective:.4g} "
                               f"r {record.primal_residual:.2e} s {record.dual_residual:.2e}")
 
-        result = solve_irl1(problem.data_op, problem.data, solver, callback=show, column_norms=problem.column_norms)
+        result = solve_irl1(problem.data_op, problem.data, solver, callback=show, column_norms=problem.column_norms,
+                            column_norm_max=None if coarse is None else coarse.column_norm_max)
+    volume = result.volume if coarse is None else coarse.refinement.combine(result.volume)
     t_solve = time.perf_counter() - t0 - t_model
     history = result.history
     metadata = {
@@ -241,13 +403,15 @@ def reconstruct(input_path: str | Path, output: str | Path, calibration_path: st
         "operator_norm": result.operator_norm,
         "data_scale": result.data_scale,
     }
+    if coarse is not None:
+        metadata["coarse_to_fine"] = coarse.record
     if not all(result.converged_rounds):
         progress.note("note: ADMM reached --max-iter before its residual tolerances in round(s) "
                       f"{[i + 1 for i, c in enumerate(result.converged_rounds) if not c]}")
     with create_store(output, "volume", rig=problem.rig.to_dict(),
                       settings={"model": asdict(settings), "solver": asdict(solver)},
                       inputs=problem.inputs, metadata=metadata, overwrite=overwrite) as out:
-        out.put("volume", result.volume)
+        out.put("volume", volume)
         out.put("objective", np.array([h.objective for h in history]))
         out.put("primal_residual", np.array([h.primal_residual for h in history]))
         out.put("dual_residual", np.array([h.dual_residual for h in history]))

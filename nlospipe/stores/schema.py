@@ -114,6 +114,12 @@ OPTIONAL_ARRAYS: dict[str, dict[str, ArraySpec]] = {
     "transient": {
         "masked": ArraySpec(("pixel",), "bool", "",
                             "sample masked by prefactor (saturated or non-finite data); its transient is 0"),
+        "resolution": ArraySpec(("time", "time"), "float64", "",
+                                "the i-step's time response A: A[k, t] is what it recovers in bin k from a unit "
+                                "arrival in bin t (recovered i ~ A i_true); reconstruct models i ~ A P v"),
+        "noise_gain": ArraySpec(("time", "time"), "float64", "(electrons/frame)^2 per DN^2",
+                                "R R^T of a linear i-step R (measurements -> transient): white measurement noise "
+                                "of variance s^2 gives the transient noise covariance s^2 R R^T"),
     },
 }
 """Arrays a store of a kind may hold beyond the required ones (written by calibrate and prefactor)."""

@@ -190,3 +190,56 @@ def test_model_options_reach_the_volume_record(stores):
     assert model["time_blur_fwhm_ns"] == 1.0 and model["prune"] == 0.0 and model["crop_time"] is True
     assert model["whiten"] == 0.05
     assert open_store(volume).metadata["model"]["time_blur_fwhm_ns"] == 1.0
+
+
+def test_time_model_of_a_prefactored_transient(stores):
+    """auto uses the i-step's stored time response; blur and none on request; errors name the problem."""
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+
+    folder, paths = stores
+    prefactored = folder / "prefactored.zarr"
+    code, out = run("prefactor", paths["capture"], "--calibration", paths["calib"], "-o", prefactored,
+                    "--method", "tikhonov")
+    assert code == 0, out
+    assert load_problem(prefactored, None, ReconstructSettings()).info["time_model"] == "weighted"
+    assert load_problem(prefactored, None, ReconstructSettings(whiten=0)).info["time_model"] == "response"
+    assert load_problem(prefactored, None, ReconstructSettings(time_model="response")).info["time_model"] == "response"
+    blurred = load_problem(prefactored, None, ReconstructSettings(time_blur_fwhm_ns=1.5)).info
+    assert blurred["time_model"] == "blur" and blurred["time_blur_fwhm_ns"] == 1.5
+    assert load_problem(prefactored, None, ReconstructSettings(time_model="none")).info["time_model"] == "none"
+    # an exact transient: nothing to model, and no response to ask for
+    assert load_problem(paths["transient"], None, ReconstructSettings()).info["time_model"] == "none"
+    code, out = run("reconstruct", paths["transient"], "-o", folder / "x.zarr", "--time-model", "response")
+    assert code == 1 and "holds no time response" in out and not (folder / "x.zarr").exists()
+    code, out = run("reconstruct", paths["capture"], "--calibration", paths["calib"], "-o", folder / "x.zarr",
+                    "--time-model", "blur")
+    assert code == 1 and "applies to transient input only" in out
+    code, out = run("reconstruct", prefactored, "-o", folder / "x.zarr", "--time-model", "sharp")
+    assert code == 1 and "time model must be one of" in out
+    volume = folder / "volume-response.zarr"
+    assert run("reconstruct", prefactored, "-o", volume, *FAST)[0] == 0
+    assert open_store(volume).metadata["model"]["time_model"] == "weighted"
+
+
+@pytest.mark.parametrize("rel_lambda", ["0.003", "0.1"])
+def test_weighted_prefactored_problem_is_the_whitened_joint_one(stores, rel_lambda):
+    """With Tikhonov's R and the metric (N + A A^T / delta)^+, ||L (A P v - i)|| is the whitened
+    joint ||W (C P v - h)|| times sqrt(delta), for every v and whatever lambda the i-step used."""
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+
+    folder, paths = stores
+    prefactored = folder / f"prefactored-{rel_lambda}.zarr"
+    code, out = run("prefactor", paths["capture"], "--calibration", paths["calib"], "-o", prefactored,
+                    "--method", "tikhonov", "--tikhonov-lambda", rel_lambda)
+    assert code == 0, out
+    settings = ReconstructSettings(prune=0.0)
+    joint = load_problem(paths["capture"], paths["calib"], settings)
+    pre = load_problem(prefactored, None, settings)
+    delta = (settings.whiten * open_store(prefactored).metadata["correlation_norm"]) ** 2
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        v = rng.random(joint.data_op.ishape).astype(np.float32)
+        a, b = joint.data_op.forward(v).astype(np.float64), pre.data_op.forward(v).astype(np.float64)
+        np.testing.assert_allclose(np.linalg.norm(b) ** 2, delta * np.linalg.norm(a) ** 2, rtol=1e-4)
+        np.testing.assert_allclose(np.vdot(b, pre.data), delta * np.vdot(a, joint.data), rtol=1e-3)
+    np.testing.assert_allclose(np.linalg.norm(pre.data) ** 2, delta * np.linalg.norm(joint.data) ** 2, rtol=1e-3)

@@ -210,3 +210,51 @@ def test_prefactor_with_the_exact_c_recovers_noise_free_transients(stores, small
         sigma = 2.5 / 2.3548 / 0.33                # compare at the resolution of the laser pulse
         a, b = gaussian_filter1d(est, sigma, axis=1), gaussian_filter1d(truth, sigma, axis=1)
         assert np.linalg.norm(a - b) / np.linalg.norm(b) < limit, settings.method
+
+
+@pytest.mark.parametrize("settings", [PrefactorSettings("tikhonov"), PrefactorSettings("lin2014"), FAST_HEIDE],
+                         ids=lambda s: s.method)
+def test_prefactor_stores_its_time_response(stores, settings):
+    """``resolution`` (T, T): column t is what the method recovers from one arrival in bin t."""
+    out = prefactor(stores["capture"], stores["root"] / f"resp-{settings.method}.zarr", stores["calib"], settings)
+    store = open_store(out["output"], "transient", verify=True)
+    a = store.array("resolution")
+    t = store.array("time_ns").size
+    assert a.shape == (t, t) and np.all(np.isfinite(a))
+    # each impulse comes back near its own bin: the response peaks within a few bins of the diagonal
+    # for the bins where C has signal (the middle half of the window)
+    middle = np.arange(t // 4, 3 * t // 4)
+    peaks = np.abs(a[:, middle]).argmax(axis=0)
+    assert np.median(np.abs(peaks - middle)) <= 2, settings.method
+    # the probes do not change what the method reports about the real pixels
+    assert store.array("transient").shape[0] == open_store(stores["capture"]).array("valid").sum()
+    # a linear method also gives its noise gain R R^T (symmetric, positive semi-definite); heide2013 none
+    assert store.has("noise_gain") == (settings.method != "heide2013")
+    if store.has("noise_gain"):
+        n = store.array("noise_gain")
+        np.testing.assert_allclose(n, n.T, atol=1e-12 * np.abs(n).max())
+        assert np.linalg.eigvalsh(n).min() > -1e-9 * np.abs(n).max()
+
+
+def test_tikhonov_time_response_is_its_filter(stores):
+    """For Tikhonov the probed response equals ``V diag(s^2 / (s^2 + lambda^2)) V^T`` exactly."""
+    out = prefactor(stores["capture"], stores["root"] / "resp-exact.zarr", stores["calib"],
+                    PrefactorSettings("tikhonov", tikhonov_lambda=0.05))
+    a = open_store(out["output"]).array("resolution")
+    c = open_store(stores["calib"]).array("correlation").astype(np.float64)
+    _, s, vt = np.linalg.svd(c, full_matrices=False)
+    lam = 0.05 * s[0]
+    expected = (vt.T * (s**2 / (s**2 + lam**2))) @ vt
+    np.testing.assert_allclose(a, expected, atol=1e-8 * np.abs(expected).max())
+    u_filter = (vt.T * (s / (s**2 + lam**2)) ** 2) @ vt            # R R^T = V diag(s^2 / (s^2 + lambda^2)^2) V^T
+    np.testing.assert_allclose(open_store(out["output"]).array("noise_gain"), u_filter,
+                               atol=1e-8 * np.abs(u_filter).max())
+
+
+def test_zero_signal_writes_no_time_response(stores, tmp_path):
+    """With nothing to recover heide2013 returns zeros; no response is stored and reconstruct falls back."""
+    group = copy_store(stores["capture"], tmp_path / "dark.zarr")
+    group["measurements"][...] = np.zeros(group["measurements"].shape, np.float32)
+    out = prefactor(tmp_path / "dark.zarr", tmp_path / "dark-t.zarr", stores["calib"], FAST_HEIDE)
+    store = open_store(out["output"])
+    assert not store.has("resolution") and not np.any(store.array("transient"))
