@@ -14,7 +14,8 @@ def bench(
     workload: str = typer.Argument("small", help="small (seconds), paper (165x120 px, 5 cm voxels) or fine (2.5 cm)"),
     output: Path = typer.Option(Path("run/bench"), "-o", "--output", help="folder for the simulated stores and results"),
     configs: str = typer.Option("full,prefactored,fast,fbp", "--configs",
-                                help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp (baseline)"),
+                                help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp (baseline), "
+                                     "c2f (coarse-to-fine: solve at twice the voxel edge, then only near the coarse surface)"),
     scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
     scaling: bool = typer.Option(False, "--scaling", help="also time P against pixels, voxels and time bins"),
 ):
@@ -25,7 +26,7 @@ def bench(
 
     from nlospipe.cli.display import RichProgress
     from nlospipe.errors import SettingsError
-    from nlospipe.stages.bench import CONFIGS, run_bench, save
+    from nlospipe.stages.bench import CONFIGS, bandwidth_lines, run_bench, save
 
     chosen = tuple(c.strip() for c in configs.split(",") if c.strip())
     unknown = [c for c in chosen if c not in CONFIGS]
@@ -38,20 +39,21 @@ def bench(
     png_path = output / workload / "bench.png"
     save(result, json_path, png_path)
     table = Table(title=f"nlospipe bench {workload} on {result.machine}")
-    for column in ("scene", "config", "prefactor s", "model s", "solve s", "peak MB", "P MB", "median m", "p90 m", "<=15 cm",
-                   "recall", "false pos", "albedo err"):
+    for column in ("scene", "config", "prefactor s", "coarse s", "model s", "solve s", "peak MB", "P MB", "median m", "p90 m",
+                   "<=15 cm", "recall", "false pos", "albedo err"):
         table.add_column(column, justify="right")
     for row in result.rows:
         m = row["metrics"]
         fmt = lambda v, spec: "-" if v is None or v != v else format(v, spec)  # noqa: E731
-        table.add_row(row["scene"], row["config"], fmt(row["seconds_prefactor"], ".1f"), fmt(row["seconds_model"], ".1f"), fmt(row["seconds_solve"], ".1f"),
+        table.add_row(row["scene"], row["config"], fmt(row["seconds_prefactor"], ".1f"), fmt(row.get("seconds_coarse"), ".1f"),
+                      fmt(row["seconds_model"], ".1f"), fmt(row["seconds_solve"], ".1f"),
                       fmt(row["peak_rss_mb"], ".0f"), fmt(row["operator_mb"], ".0f"), fmt(m.get("depth_median_m"), ".3f"),
                       fmt(m.get("depth_p90_m"), ".3f"), fmt(m.get("within_15cm"), ".2f"), fmt(m.get("recall"), ".2f"),
                       fmt(m.get("false_positive_rate"), ".2f"), fmt(m.get("albedo_rel_error"), ".3f"))
     console.print(table)
     bw = result.bandwidth
-    console.print(f"memory bandwidth: copy {bw['copy_gb_s']:.1f} GB/s; P forward {bw['forward_gb_s']:.1f} GB/s "
-                  f"({bw['forward_ratio']:.0%} of copy), adjoint {bw['adjoint_gb_s']:.1f} GB/s ({bw['adjoint_ratio']:.0%})")
+    for line in bandwidth_lines(bw):
+        console.print(line)
     if result.scaling:
         scale = Table(title="cost of P against problem size")
         for column in ("axis", "patches", "voxels", "bins", "nnz", "MB", "build s", "forward s", "adjoint s"):
