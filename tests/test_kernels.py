@@ -191,3 +191,35 @@ def test_sparse_transport_dot_test_and_dtype():
     assert z.dtype == np.float32 and z.shape == ishape
     np.testing.assert_allclose(z.ravel(), m.T @ y.ravel(), rtol=1e-5, atol=1e-6)
     assert op.H.forward(y).dtype == np.float32
+
+
+def test_transpose_in_row_order_matches_scipy():
+    from nlospipe.transport.kernels import transpose_in_row_order
+
+    rng = np.random.default_rng(11)
+    m = random_csr(rng, 40, 25, 0.2, 0.3)
+    order = rng.permutation(40)
+    got = transpose_in_row_order(m, order)
+    want = m[order].T.tocsr()
+    want.sort_indices()
+    assert got.shape == (25, 40) and got.has_sorted_indices
+    np.testing.assert_array_equal(got.indptr, want.indptr)
+    np.testing.assert_array_equal(got.indices, want.indices)
+    np.testing.assert_array_equal(got.data, want.data)
+    with pytest.raises(ValueError, match="order has 39 entries"):
+        transpose_in_row_order(m, order[:-1])
+
+
+def test_sparse_transport_keeps_p_transpose_in_bin_major_order():
+    """Column k N + n of the stored P^T is row n T + k of P; the adjoint is still P^T y."""
+    rng = np.random.default_rng(12)
+    n, t = 5, 7
+    m = random_csr(rng, n * t, 12, 0.3)
+    op = SparseTransport(m, oshape=(n, t), ishape=(12,))
+    dense = m.toarray()
+    stored = op._matrix_t.toarray()
+    for pixel in range(n):
+        for k in range(t):
+            np.testing.assert_array_equal(stored[:, k * n + pixel], dense[pixel * t + k])
+    y = rng.standard_normal((n, t)).astype(np.float32)
+    np.testing.assert_allclose(op.adjoint(y), dense.T @ y.ravel(), rtol=1e-5, atol=1e-6)

@@ -221,7 +221,8 @@ class Vstack(Linop):
 class MatrixLinop(Linop):
     """A dense or scipy-sparse matrix ``M`` (osize x isize) seen with N-d shapes."""
 
-    def __init__(self, matrix, oshape=None, ishape=None, dtype=None):
+    def __init__(self, matrix, oshape=None, ishape=None, dtype=None, transpose: bool = True):
+        """``transpose=False`` leaves ``_matrix_t`` to the subclass (which then must set it)."""
         self.matrix = matrix if sp.issparse(matrix) else np.asarray(matrix)
         dtype = dtype or self.matrix.dtype
         oshape = oshape if oshape is not None else matrix.shape[0]
@@ -229,7 +230,8 @@ class MatrixLinop(Linop):
         super().__init__(oshape, ishape, dtype)
         if (self.osize, self.isize) != tuple(matrix.shape):
             raise ValueError(f"matrix shape {matrix.shape} does not match {self.oshape} <- {self.ishape}")
-        self._matrix_t = self.matrix.T.tocsr() if sp.issparse(self.matrix) else self.matrix.T
+        if transpose:
+            self._matrix_t = self.matrix.T.tocsr() if sp.issparse(self.matrix) else self.matrix.T
 
     def _forward(self, x):
         return np.asarray(self.matrix @ x.ravel(), dtype=self.dtype)

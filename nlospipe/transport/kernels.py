@@ -221,3 +221,45 @@ class CsrKernel:
         with _LAUNCH_LOCK:
             csr_matvec_blocks(self.indptr, self.indices, self.data, x, starts, out)
         return out
+
+
+@njit(cache=True, nogil=True)
+def _transpose_in_row_order(indptr, indices, data, order, n_cols, out_indptr, out_indices,
+                            out_data):  # pragma: no cover - compiled
+    """Fill the CSR arrays of ``A^T`` with column ``i`` of ``A^T`` = row ``order[i]`` of ``A``."""
+    for j in range(indices.size):
+        out_indptr[indices[j] + 1] += 1
+    for c in range(n_cols):
+        out_indptr[c + 1] += out_indptr[c]
+    fill = out_indptr[:-1].copy()
+    for i in range(order.size):
+        r = order[i]
+        for j in range(indptr[r], indptr[r + 1]):
+            c = indices[j]
+            out_indices[fill[c]] = i
+            out_data[fill[c]] = data[j]
+            fill[c] += 1
+
+
+def transpose_in_row_order(matrix: sp.csr_matrix, order: np.ndarray) -> sp.csr_matrix:
+    """CSR of ``(Q A)^T`` for the row permutation ``Q`` that puts row ``order[i]`` of ``A`` at ``i``.
+
+    One counting pass over the non-zeros (the CSR-to-CSC transpose, visiting the rows in
+    ``order``), so the column indices of every output row come out sorted, with no temporary
+    beyond the output: ``nnz (4 + 4) + (C + 1) 4`` bytes for float32 values and int32 indices.
+    ``order`` must be a permutation of ``0 .. R-1`` (not checked beyond its length).
+    """
+    n_rows, n_cols = matrix.shape
+    order = np.ascontiguousarray(order, dtype=np.int64)
+    if order.size != n_rows:
+        raise ValueError(f"order has {order.size} entries, the matrix {n_rows} rows")
+    if n_rows > _INT32_MAX or matrix.nnz > _INT32_MAX:
+        raise ValueError("transpose_in_row_order: the matrix does not fit int32 indices")
+    indptr = np.zeros(n_cols + 1, np.int32)
+    indices = np.empty(matrix.nnz, np.int32)
+    data = np.empty(matrix.nnz, matrix.dtype)
+    _transpose_in_row_order(_index_array(matrix.indptr), _index_array(matrix.indices), matrix.data, order, n_cols,
+                            indptr, indices, data)
+    out = sp.csr_matrix((data, indices, indptr), shape=(n_cols, n_rows), copy=False)
+    out.has_sorted_indices = True
+    return out
