@@ -15,7 +15,8 @@ def bench(
     output: Path = typer.Option(Path("run/bench"), "-o", "--output", help="folder for the simulated stores and results"),
     configs: str = typer.Option("full,prefactored,fast,fbp", "--configs",
                                 help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp (baseline), "
-                                     "c2f (coarse-to-fine: solve at twice the voxel edge, then only near the coarse surface)"),
+                                     "c2f (coarse-to-fine: solve at twice the voxel edge, then only near the coarse surface), "
+                                     "precond (full with --precondition)"),
     scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
     scaling: bool = typer.Option(False, "--scaling", help="also time P against pixels, voxels and time bins"),
 ):

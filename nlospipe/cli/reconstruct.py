@@ -45,6 +45,8 @@ def reconstruct(
     nonnegative: bool = typer.Option(True, "--nonnegative/--signed", help="constrain v >= 0"),
     rounds: int = typer.Option(3, "--irl1-rounds", help="IRL1 re-weighting rounds (paper: 3)"),
     max_iter: int = typer.Option(None, "--max-iter", help="ADMM iterations per IRL1 round at most"),
+    precondition: bool = typer.Option(False, "--precondition/--no-precondition", help="solve for the column-normalised "
+                                      "volume w = ||P e_j|| v / max ||P e_j|| (Jacobi preconditioning; see docs/reconstruct.md)"),
     variant: str = typer.Option("exact", "--variant", help="exact (standard ADMM v-step, default) or linearized (paper Alg. 1)"),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
@@ -68,7 +70,7 @@ def reconstruct(
     changes = {k: v for k, v in (("tv_weight", tv_weight), ("l1_weight", l1_weight), ("max_iter", max_iter)) if v is not None}
     try:
         solver = replace(solver, heightfield=heightfield, nonnegative=nonnegative, irl1_rounds=rounds,
-                         variant=variant, **changes)
+                         variant=variant, precondition=precondition, **changes)
     except ValueError as exc:
         raise SettingsError(str(exc)) from exc
     if whiten < 0:

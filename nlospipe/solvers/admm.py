@@ -37,7 +37,7 @@ parameters fits data of any units. IRL1 (Eq. 17): ``W = 1 / (|v| / max|v| + eps)
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -59,7 +59,9 @@ class ADMMSettings:
     when ``r > 10 s`` and halves when ``s > 10 r``); ``variant`` ``"linearized"`` (paper
     Alg. 1) or ``"exact"`` (standard ADMM v-step); ``irl1_rounds``
     (paper 3) with ``irl1_eps`` (paper 0.1); ``cg_iterations`` and ``cg_tol`` per v-step;
-    ``max_iter`` per round; ``eps_abs``/``eps_rel`` stopping tolerances.
+    ``max_iter`` per round; ``eps_abs``/``eps_rel`` stopping tolerances; ``precondition`` solves
+    for the column-normalised variable ``w_j = ||A e_j|| v_j / max_j ||A e_j||`` (Jacobi
+    preconditioning, :func:`solve_irl1`; needs the column norms).
     """
 
     tv_weight: float = 0.01
@@ -76,6 +78,7 @@ class ADMMSettings:
     eps_rel: float = 1e-3
     variant: str = "exact"
     adaptive_rho: bool = True
+    precondition: bool = False
 
     def __post_init__(self):
         if self.variant not in ("linearized", "exact"):
@@ -264,6 +267,8 @@ def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSe
     data = np.asarray(data, np.float32)
     if not np.all(np.isfinite(data)):
         raise ValueError("solve_irl1: data contains NaN or inf; mask those samples first")
+    if settings.precondition and column_norms is not None:
+        return _solve_preconditioned(data_op, data, settings, callback, rng_seed, column_norms, column_norm_max)
     a_norm = float(np.sqrt(operator_norm_squared(data_op, iterations=30, tol=1e-4, rng=rng_seed)))
     if a_norm == 0.0:
         return ADMMResult(np.zeros(data_op.ishape, np.float32), operator_norm=0.0)
@@ -304,3 +309,33 @@ def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSe
             weights = (base / (np.abs(v) / peak + settings.irl1_eps)).astype(np.float32)
     result.volume = (v / a_norm).astype(np.float32)
     return result
+
+
+def _solve_preconditioned(data_op: Linop, data: np.ndarray, settings: ADMMSettings, callback, rng_seed: int,
+                          column_norms: np.ndarray, column_norm_max: float | None) -> ADMMResult:
+    r""":func:`solve_irl1` in the column-normalised variable ``w`` (``settings.precondition``).
+
+    With ``n_j = ||A e_j||`` and ``R`` the reference norm (``column_norm_max``, else
+    ``max_j n_j``), ``v_j = (R / n_j) w_j`` on the support (``n_j > 0``), so every column of
+    ``A diag(R / n)`` has norm ``R``. The column-weighted L1 term becomes a plain one,
+    ``theta sum_j (n_j / R) |v_j| = theta sum_j |w_j|``; the TV and height-field terms act on
+    ``w``. Why: the height-field projection keeps each column's largest entry, and early
+    conjugate-gradient iterates in ``v`` are roughly ``n_j`` times a correlation, which favours
+    the voxels nearest the wall (larger ``n_j``); in ``w`` they are the correlation itself.
+    Returns ``v`` (the volume in the units of the unpreconditioned problem).
+    """
+    from nlospipe.solvers.linop import Compose, Multiply
+
+    shape = data_op.ishape
+    norms = np.asarray(column_norms, np.float64).reshape(shape)
+    if norms.max() <= 0:
+        return solve_irl1(data_op, data, replace(settings, precondition=False), callback, rng_seed)
+    reference = norms.max() if column_norm_max is None else max(float(column_norm_max), norms.max())
+    support = norms > 0
+    to_v = np.where(support, reference / np.where(support, norms, 1.0), 0.0).astype(np.float32)
+    op = Compose([data_op, Multiply(shape, to_v)])
+    result = solve_irl1(op, data, replace(settings, precondition=False), callback, rng_seed,
+                        support.astype(np.float64))
+    result.volume = (result.volume * to_v).astype(np.float32)
+    return result
+

@@ -7,6 +7,7 @@ own peak resident memory), and ``evaluate`` scores the result against the ground
 ``full``      the default solver on ``||C P v - h||`` (ADMM, 3 IRL1 rounds, 30 iterations each) over the
               whole grid (``--coarse-to-fine 1``)
 ``fast``      the ``--preset fast`` settings (patches two voxels wide, 1 round of 20 iterations, whole grid)
+``precond``   ``full`` with ``--precondition`` (the solve in the column-normalised variable)
 ``c2f``       coarse-to-fine (``--coarse-to-fine 2``): the default solver at twice the voxel edge, then
               the default solver on the fine voxels near the coarse surface; its time includes both
 ``prefactored`` pre-factoring (``prefactor --method tikhonov``: i = C^-1 h with a GCV-chosen
@@ -62,7 +63,7 @@ WORKLOADS = {
     "paper": Workload("calib/rigs/paper.toml", ("letters", "mirror", "albedo", "empty"), 0.05),
     "fine": Workload("calib/rigs/paper.toml", ("letters",), 0.025, pixel_bin=7),
 }
-CONFIGS = ("full", "prefactored", "fast", "fbp", "c2f")
+CONFIGS = ("full", "prefactored", "fast", "fbp", "c2f", "precond")
 
 
 def preset(name: str, voxel_size_m: float | None, pixel_bin: int, rig):
@@ -73,13 +74,15 @@ def preset(name: str, voxel_size_m: float | None, pixel_bin: int, rig):
 
     if name == "full":
         return ReconstructSettings(voxel_size_m, pixel_bin, coarse_factor=1), ADMMSettings()
+    if name == "precond":
+        return ReconstructSettings(voxel_size_m, pixel_bin, coarse_factor=1), ADMMSettings(precondition=True)
     if name == "c2f":
         return ReconstructSettings(voxel_size_m, pixel_bin, coarse_factor=2), ADMMSettings()
     if name == "fast":
         size = voxel_size_m or rig.settings.volume.voxel_size_m
         coarse = 2 * (pixel_bin or model.auto_bin(rig, size))
         return ReconstructSettings(voxel_size_m, coarse, coarse_factor=1), ADMMSettings(irl1_rounds=1, max_iter=20)
-    raise SettingsError(f"unknown preset {name!r}; choose full, c2f or fast")
+    raise SettingsError(f"unknown preset {name!r}; choose full, c2f, precond or fast")
 
 
 def filtered_backprojection(data_op, data: np.ndarray) -> np.ndarray:
@@ -100,7 +103,7 @@ def _run_config(args) -> dict:
     from nlospipe.stores.store import open_store
 
     rig = rig_of(open_store(capture))
-    settings, solver = preset(config if config in ("fast", "c2f") else "full", voxel, pixel_bin, rig)
+    settings, solver = preset(config if config in ("fast", "c2f", "precond") else "full", voxel, pixel_bin, rig)
     t0 = time.perf_counter()
     t_prefactor = 0.0
     source, cal = capture, calibration

@@ -134,3 +134,28 @@ def test_settings_are_validated():
         ADMMSettings(variant="fast")
     with pytest.raises(ValueError, match="non-negative"):
         ADMMSettings(l1_weight=-1.0)
+
+
+def test_preconditioned_solve_recovers_the_planted_height_field_in_volume_units():
+    """``precondition`` solves for w = n v / max n; the returned volume is v again (A v ~ b)."""
+    rng = np.random.default_rng(4)
+    op = _transport()
+    v_true, cols, depths = _planted(op.ishape, rng)
+    data = op.forward(v_true)
+    norms = np.sqrt(np.bincount(op.matrix.indices, op.matrix.data.astype(float) ** 2, op.matrix.shape[1]))
+    settings = ADMMSettings(max_iter=150, l1_weight=0.02, tv_weight=0.0, cg_iterations=20, precondition=True)
+    v = solve_irl1(op, data, settings, column_norms=norms).volume
+    nz = op.ishape[0]
+    flat = v.reshape(nz, -1)
+    assert list(flat[:, cols].argmax(axis=0)) == list(depths)
+    # IRL1 reweights by |w|, so the voxel the data sees least (smallest norm, smallest w) is shrunk
+    # the most; the best-seen one keeps its amplitude
+    seen = norms.reshape(nz, -1)[depths, cols]
+    np.testing.assert_allclose(flat[depths, cols][np.argmax(seen)], 1.0, rtol=0.3)
+    assert np.argmin(flat[depths, cols]) == np.argmin(seen)
+    residual = np.linalg.norm(op.forward(v) - data) / np.linalg.norm(data)
+    assert residual < 0.3
+    # without column norms there is nothing to normalise by: the plain solve
+    plain = solve_irl1(op, data, ADMMSettings(max_iter=5, precondition=False)).volume
+    same = solve_irl1(op, data, ADMMSettings(max_iter=5, precondition=True)).volume
+    np.testing.assert_array_equal(plain, same)
