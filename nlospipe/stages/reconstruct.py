@@ -1,5 +1,6 @@
-"""``reconstruct``: recover the hidden volume ``v`` from a transient store (``||P v - i||``) or a
-capture plus a calibration store (``||C P v - h||``) with the paper's ADMM + IRL1 solver.
+"""``reconstruct``: recover the hidden volume ``v`` from a transient store (``||L (A P v - i)||``,
+:func:`transient_time_model`) or a capture plus a calibration store (``||W (C P v - h)||``,
+:func:`whitening`) with the paper's ADMM + IRL1 solver.
 
 Layers: :func:`load_problem` turns stores into arrays and a forward model,
 :func:`solve` runs the solver (pure arrays), :func:`reconstruct` writes the volume store.
