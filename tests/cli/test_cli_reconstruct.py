@@ -204,6 +204,9 @@ def test_time_model_of_a_prefactored_transient(stores):
     assert load_problem(prefactored, None, ReconstructSettings()).info["time_model"] == "weighted"
     assert load_problem(prefactored, None, ReconstructSettings(whiten=0)).info["time_model"] == "response"
     assert load_problem(prefactored, None, ReconstructSettings(time_model="response")).info["time_model"] == "response"
+    for model_name in ("weighted", "response", "blur"):   # a cropped time window keeps operator and data in step
+        cropped = load_problem(prefactored, None, ReconstructSettings(time_model=model_name, crop_time=True))
+        assert cropped.data_op.oshape == cropped.data.shape, model_name
     blurred = load_problem(prefactored, None, ReconstructSettings(time_blur_fwhm_ns=1.5)).info
     assert blurred["time_model"] == "blur" and blurred["time_blur_fwhm_ns"] == 1.5
     assert load_problem(prefactored, None, ReconstructSettings(time_model="none")).info["time_model"] == "none"
