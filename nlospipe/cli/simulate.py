@@ -88,6 +88,7 @@ def transient(
     from nlospipe.cli.display import RichProgress, console
     from nlospipe.stages.simulate import write_true_transient
 
+    # frames and ambient do not enter an exact transient; the store records neither (write_true_transient)
     settings = _scene_settings(scene, 1, seed, False, samples_per_voxel)
     path = write_true_transient(load_rig_option(rig), settings, output, overwrite, RichProgress())
     console.print(f"wrote transient store {path}")

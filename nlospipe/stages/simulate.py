@@ -111,11 +111,18 @@ def write_calibration_capture(rig: Rig, frames: int, seed: int, output: str | Pa
 
 def write_true_transient(rig: Rig, settings: SceneSettings, output: str | Path, overwrite: bool = False,
                          progress=QUIET) -> Path:
-    """Write the noise-free transient of a scene as a ``transient`` store (for developing reconstruct)."""
+    """Write the noise-free transient of a scene as a ``transient`` store (for developing reconstruct).
+
+    The transient is exact: it has no frames and no noise, and ambient light (unmodulated) never
+    enters it, so ``settings.frames`` and ``settings.ambient`` play no part and are not recorded;
+    the record's settings are ``scene``, ``seed`` and ``samples_per_voxel``, and its metadata says
+    ``method: "exact"`` (what ``reconstruct`` reads to tell it from a pre-factored transient).
+    """
     output = check_output_path(output, overwrite)
     rendered = _render(rig, settings, progress, with_measurements=False)
     metadata = _rig_metadata(rig) | {"source": "simulator (exact, noise-free)", "method": "exact"}
-    with create_store(output, "transient", rig=rig.to_dict(), settings=asdict(settings), metadata=metadata,
+    recorded = {"scene": settings.scene, "seed": settings.seed, "samples_per_voxel": settings.samples_per_voxel}
+    with create_store(output, "transient", rig=rig.to_dict(), settings=recorded, metadata=metadata,
                       overwrite=overwrite) as out:
         out.put("transient", rendered.transient)
         out.put("time_ns", rig.settings.pmd.time_ns)

@@ -9,7 +9,8 @@ The root group attribute ``nlospipe`` is a JSON object::
     id              uuid4 string, unique per store
     created         ISO 8601 UTC time the write finished
     package_version nlospipe version that wrote it
-    command         the command line that wrote it (for reproductions)
+    command         the command line that wrote it, program name first, shell-quoted with
+                    shlex.join so it can be pasted back into a shell (for reproductions)
     complete        true once every array is written (false: an interrupted or partial store)
     rig             the rig settings (plain dict) or null
     settings        the settings of the stage that wrote it
@@ -23,7 +24,10 @@ Atomic writes
 A store is written into a sibling folder ``<out>.tmp-<uuid>`` and renamed onto ``<out>``
 only after its last array and its record are on disk, so an interrupted write leaves a
 ``.tmp-`` folder and never a store that looks complete. An existing ``<out>`` is replaced
-only with ``overwrite=True``, and only after the new store is complete.
+only with ``overwrite=True``, and only after the new store is complete: it is renamed to
+``<out>.old-<hex>`` (renamed back if the second rename fails), the new store onto ``<out>``,
+and the old one deleted. A kill between those two renames leaves no ``<out>``; ``open_store``
+then names the ``.old-`` (and complete ``.tmp-``) sibling and the ``mv`` that recovers it.
 """
 
 from __future__ import annotations
@@ -31,10 +35,12 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import shlex
 import shutil
 import sys
 import uuid
 from contextlib import contextmanager
+from glob import escape as glob_escape
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
@@ -46,6 +52,8 @@ from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.stores.schema import KINDS, SCHEMA_VERSION, TRUTH_ARRAYS, ArraySpec
 
 RECORD_KEY = "nlospipe"
+OLD_INFIX = ".old-"
+"""``<out>.old-<12 hex>``: the previous store while ``--overwrite`` swaps the new one into place."""
 
 
 def jsonable(value):
@@ -159,7 +167,7 @@ def build_record(kind: str, *, rig: dict | None, settings: dict, inputs=(), meta
         "id": str(uuid.uuid4()),
         "created": now_utc(),
         "package_version": __version__,
-        "command": " ".join(Path(sys.argv[0]).name if i == 0 else a for i, a in enumerate(sys.argv)),
+        "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
         "complete": complete,
         "rig": jsonable(rig),
         "settings": jsonable(settings),
@@ -210,9 +218,13 @@ def _replace(tmp: Path, path: Path, overwrite: bool) -> None:
     if path.exists():
         if not overwrite:
             raise OutputExistsError(f"output {str(path)!r} appeared while writing; pass --overwrite to replace it")
-        old = path.with_name(f"{path.name}.old-{uuid.uuid4().hex[:12]}")
+        old = path.with_name(f"{path.name}{OLD_INFIX}{uuid.uuid4().hex[:12]}")
         path.rename(old)
-        tmp.rename(path)
+        try:
+            tmp.rename(path)
+        except BaseException:
+            old.rename(path)  # put the previous store back; the caller removes tmp
+            raise
         shutil.rmtree(old, ignore_errors=True)
     else:
         tmp.rename(path)
@@ -278,6 +290,38 @@ class Store:
         return "sha256:" + combined.hexdigest()
 
 
+def _interrupted_swap_hint(path: Path) -> str:
+    """For a missing ``path``: how to recover the store an interrupted ``--overwrite`` left beside it.
+
+    A process killed between the two renames of :func:`_replace` leaves the previous store as
+    ``<path>.old-<hex>`` (and the new, complete one as ``<path>.tmp-<hex>``). Nothing is renamed
+    here: a writer may be between its two renames at this very moment.
+    """
+    parent = path.parent
+    if not parent.is_dir():
+        return ""
+    olds = sorted(p for p in parent.glob(f"{glob_escape(path.name)}{OLD_INFIX}*") if p.is_dir())
+    if not olds:
+        return ""
+    old = max(olds, key=lambda p: p.stat().st_ctime)  # a rename updates ctime: the newest swap
+    hint = (f", but {str(old)!r} is left from an interrupted --overwrite (the previous store); "
+            f"recover it with: mv {shlex.quote(str(old))} {shlex.quote(str(path))}")
+    for tmp in sorted(parent.glob(f"{glob_escape(path.name)}.tmp-*")):
+        if _is_complete_store(tmp):
+            hint += (f" (or keep the new, complete store instead: "
+                     f"mv {shlex.quote(str(tmp))} {shlex.quote(str(path))})")
+            break
+    return hint
+
+
+def _is_complete_store(path: Path) -> bool:
+    try:
+        record = json.loads((path / "zarr.json").read_text())["attributes"][RECORD_KEY]
+        return record.get("complete") is True and record.get("checksum") is not None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return False
+
+
 def open_store(path: str | Path, kind: str | tuple[str, ...] | None = None, *, verify: bool = False,
                allow_partial: bool = False) -> Store:
     """Open and validate a store; every failure is a :class:`StoreError` that says which and why.
@@ -297,7 +341,7 @@ def open_store(path: str | Path, kind: str | tuple[str, ...] | None = None, *, v
     want = (kind,) if isinstance(kind, str) else kind
     label = f"store {str(path)!r}"
     if not path.exists():
-        raise StoreError(f"{label} does not exist")
+        raise StoreError(f"{label} does not exist{_interrupted_swap_hint(path)}")
     if not path.is_dir():
         raise StoreError(f"{label} is not a zarr store folder")
     try:

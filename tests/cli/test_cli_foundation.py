@@ -48,6 +48,18 @@ def test_simulate_capture_then_info(tmp_path):
     assert quick.exit_code == 0 and "checksum not verified" in quick.text
 
 
+def test_simulate_transient_records_what_it_simulated(tmp_path):
+    out = tmp_path / "transient.zarr"
+    result = invoke("simulate", "transient", "--rig", RIG, "--scene", "tilted", "--seed", "3", "-o", out)
+    assert result.exit_code == 0, result.output
+    store = open_store(out, "transient", verify=True)
+    # exact and noise-free: no frames, no ambient light, nothing that pretends otherwise
+    assert store.settings == {"scene": "tilted", "seed": 3, "samples_per_voxel": 4}
+    assert store.metadata["method"] == "exact"
+    assert store.metadata["source"] == "simulator (exact, noise-free)"
+    np.testing.assert_array_equal(store.array("transient"), store.array("truth/transient"))
+
+
 def test_info_json_prints_the_record(tmp_path):
     import json
 

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import datetime as dt
 import json
+import shlex
 import shutil
+import sys
 import uuid
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -100,6 +103,15 @@ def test_record_holds_the_provenance(tmp_path):
                               "checksum": source_store.record["checksum"]}]
     assert rec["checksum"].startswith("sha256:") and len(rec["checksum"]) == 7 + 64
     assert rec["checksum"] == open_store(out).compute_checksum()
+
+
+def test_command_is_recorded_shell_quoted(tmp_path, monkeypatch):
+    argv = ["/usr/local/bin/nlospipe", "simulate", "capture", "--rig", "my rigs/paper's.toml", "-o", "a;b.zarr"]
+    monkeypatch.setattr(sys, "argv", argv)
+    write(tmp_path / "v.zarr", "volume")
+    command = open_store(tmp_path / "v.zarr").record["command"]
+    assert command == "nlospipe simulate capture --rig 'my rigs/paper'\"'\"'s.toml' -o 'a;b.zarr'"
+    assert shlex.split(command) == ["nlospipe", *argv[1:]]          # pastes back into a shell unchanged
 
 
 def test_every_store_gets_a_new_id_and_content_checksum_depends_on_content(tmp_path):
@@ -203,6 +215,47 @@ def test_overwrite_replaces_only_after_completion(tmp_path):
     assert store.id != old_id
     np.testing.assert_array_equal(store.array("correlation"), new_arrays["correlation"])
     assert siblings(path) == []                          # neither .tmp- nor .old- left
+
+
+def test_interrupt_between_the_two_renames_of_overwrite_puts_the_old_store_back(tmp_path, monkeypatch):
+    path = tmp_path / "out.zarr"
+    write(path, "calibration")
+    old = open_store(path).record
+    real_rename = Path.rename
+
+    def rename(self, target):
+        if ".tmp-" in self.name:                         # the second rename: new store onto path
+            raise KeyboardInterrupt
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", rename)
+    with pytest.raises(KeyboardInterrupt):
+        write(path, "calibration", example_arrays("calibration", seed=7), overwrite=True)
+    monkeypatch.undo()
+    assert open_store(path, verify=True).record == old
+    assert siblings(path) == []
+
+
+def test_open_after_a_kill_between_the_two_renames_names_the_old_store(tmp_path):
+    path = tmp_path / "out.zarr"
+    write(path, "calibration")
+    write(tmp_path / "new.zarr", "calibration", example_arrays("calibration", seed=7))
+    old, new = tmp_path / "out.zarr.old-0123456789ab", tmp_path / "out.zarr.tmp-ba9876543210"
+    path.rename(old)                                     # the state a kill -9 between the renames leaves
+    (tmp_path / "new.zarr").rename(new)
+    with pytest.raises(StoreError) as info:
+        open_store(path)
+    message = str(info.value)
+    assert message.startswith(f"store {str(path)!r} does not exist, but {str(old)!r} is left from an interrupted "
+                              f"--overwrite (the previous store); recover it with: mv {old} {path}")
+    assert f"mv {new} {path}" in message
+    assert sorted(p.name for p in tmp_path.iterdir()) == [old.name, new.name]    # open renames nothing
+
+
+def test_open_missing_path_without_leftovers_gives_no_hint(tmp_path):
+    (tmp_path / "other.zarr.old-0123456789ab").mkdir()
+    with pytest.raises(StoreError, match=r"does not exist$"):
+        open_store(tmp_path / "nope.zarr")
 
 
 def test_existing_output_without_overwrite_fails_before_anything_is_written(tmp_path):
