@@ -2,7 +2,7 @@
 # The whole pipeline on the simulated paper rig:
 #   simulate capture + calibration sweep -> calibrate -> prefactor -> reconstruct -> render -> evaluate
 # Usage: scripts/demo.sh NLOSPIPE RUN_DIR   (make demo passes .venv/bin/nlospipe and run/)
-# About 4 minutes on 2 cores.
+# About 1.5 minutes on 2 cores once .venv exists (81 s measured on a fresh clone, session 3).
 set -euo pipefail
 NLOSPIPE=${1:-nlospipe}
 RUN=${2:-run}
