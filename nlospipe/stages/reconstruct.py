@@ -122,12 +122,14 @@ class TimeModel:
     """A transient's time model: ``i_fit ~ after_p (P v)`` against ``i_fit = on_data i``.
 
     ``after_p`` (R, T_kept) is applied to P's output (None: identity); ``on_data`` (R, T) maps
-    the store's transient to the fitted data (None: keep the kept bins ``i[:, bins]``).
+    the store's transient to the fitted data (None: keep the kept bins ``i[:, bins]``);
+    ``blur_fwhm_ns`` the width ``blur`` used (ns), None for the other models.
     """
 
     name: str
     after_p: np.ndarray | None = None
     on_data: np.ndarray | None = None
+    blur_fwhm_ns: float | None = None
 
 
 def transient_time_model(source: Store, settings: ReconstructSettings, rig: Rig, time_ns: np.ndarray,
@@ -177,7 +179,7 @@ def transient_time_model(source: Store, settings: ReconstructSettings, rig: Rig,
     if name == "blur":
         fwhm = settings.time_blur_fwhm_ns
         fwhm = rig.settings.laser.pulse_fwhm_ns if fwhm is None else fwhm
-        return TimeModel(name, time_blur_matrix(time_ns, fwhm) if fwhm > 0 else None)
+        return TimeModel(name, time_blur_matrix(time_ns, fwhm) if fwhm > 0 else None, blur_fwhm_ns=fwhm)
     return TimeModel(name)
 
 
@@ -296,9 +298,8 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     if correlation is None:
         time_model = transient_time_model(source, settings, rig, time_ns, reach.bins)
         info["time_model"] = time_model.name
-        if time_model.name == "blur":
-            fwhm = settings.time_blur_fwhm_ns
-            info["time_blur_fwhm_ns"] = rig.settings.laser.pulse_fwhm_ns if fwhm is None else fwhm
+        if time_model.blur_fwhm_ns is not None:
+            info["time_blur_fwhm_ns"] = time_model.blur_fwhm_ns
         if time_model.after_p is not None:
             data_op = Compose([CorrelationLinop(time_model.after_p, patches.count), p_op])
         data = data[:, reach.bins] if time_model.on_data is None else data @ time_model.on_data.T
