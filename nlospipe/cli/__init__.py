@@ -13,6 +13,7 @@ from nlospipe.cli import bench as _bench
 from nlospipe.cli import calibrate as _calibrate
 from nlospipe.cli import capture as _capture
 from nlospipe.cli import info as _info
+from nlospipe.cli import interchange as _interchange
 from nlospipe.cli import prefactor as _prefactor
 from nlospipe.cli import reconstruct as _reconstruct
 from nlospipe.cli import simulate as _simulate
@@ -26,6 +27,8 @@ app = typer.Typer(
     add_completion=False,
 )
 app.add_typer(_simulate.app, name="simulate")
+app.add_typer(_interchange.import_app, name="import")
+app.add_typer(_interchange.export_app, name="export")
 app.command("reconstruct")(_reconstruct.reconstruct)
 app.command("render")(_reconstruct.render)
 app.command("evaluate")(_reconstruct.evaluate)

@@ -51,6 +51,9 @@ class CameraSettings:
     invalid_right: int = field_spec(0, unit="px", lo=0, hi=64)
     invalid_top: int = field_spec(0, unit="px", lo=0, hi=64)
     invalid_bottom: int = field_spec(0, unit="px", lo=0, hi=64)
+    vignetting: bool = field_spec(
+        True, doc="the lens's cos^4 fall-off applies (a camera imaging the wall); false for a scanned sensor "
+                  "that sees every wall point on its axis, e.g. an imported capture")
 
     def __post_init__(self):
         if (self.fov_deg is None) == (self.focal_px is None):

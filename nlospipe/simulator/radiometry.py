@@ -61,8 +61,15 @@ def ambient_electrons(rig) -> float:
 
 
 def vignetting(rig) -> np.ndarray:
-    """``cos^4(alpha)`` per pixel, shape (height, width): the camera's natural fall-off."""
+    """``cos^4(alpha)`` per pixel, shape (height, width): the camera's natural fall-off.
+
+    Ones when ``camera.vignetting`` is false (a scanned sensor that sees each wall point on its
+    axis, as in an imported capture).
+    """
     from nlospipe.rig.geometry import camera_axes, pixel_rays
 
+    cam = rig.settings.camera
+    if not cam.vignetting:
+        return np.ones((cam.height_px, cam.width_px))
     forward = camera_axes(rig)[2]
     return (pixel_rays(rig) @ forward) ** 4

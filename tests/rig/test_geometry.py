@@ -191,3 +191,14 @@ def test_up_parallel_to_the_view_direction_is_an_error(small_rig):
         camera_axes(rig)
     with pytest.raises(SettingsError, match="camera.up is parallel"):
         wall_map(rig)
+
+
+def test_vignetting_is_cos4_or_ones_when_off(straight_rig):
+    from nlospipe.simulator.radiometry import vignetting
+
+    on = vignetting(straight_rig)
+    assert on[H // 2, W // 2] == pytest.approx(1.0) and on[0, 0] < 0.99
+    np.testing.assert_allclose(on, (pixel_rays(straight_rig) @ [0, 0, -1.0]) ** 4)
+    off = rig_with(straight_rig, camera={"vignetting": False})
+    assert off.settings.camera.vignetting is False and straight_rig.settings.camera.vignetting is True
+    np.testing.assert_array_equal(vignetting(off), np.ones((H, W)))

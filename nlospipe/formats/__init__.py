@@ -1,0 +1,1 @@
+"""Readers and writers of other projects' file formats (no store code: the stages do the conversion)."""
