@@ -11,12 +11,17 @@ from nlospipe.cli.common import user_errors
 
 @user_errors
 def bench(
-    workload: str = typer.Argument("small", help="small (seconds), paper (165x120 px, 5 cm voxels) or fine (2.5 cm)"),
+    workload: str = typer.Argument("small", help="small (seconds), paper (165x120 px, 5 cm voxels), fine (2.5 cm) or "
+                                   "validation (the independent renders of ../shared/validation; configs default, "
+                                   "admm, fbp)"),
+    validation_dir: Path = typer.Option(None, "--validation-dir", help="validation: folder of SCENE.hdf5 and "
+                                        "SCENE.truth.npz (default: ../shared/validation beside the checkout)"),
     output: Path = typer.Option(Path("run/bench"), "-o", "--output", help="folder for the simulated stores and results"),
-    configs: str = typer.Option("full,prefactored,fast,fbp", "--configs",
+    configs: str = typer.Option(None, "--configs",
                                 help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp (baseline), "
                                      "c2f (coarse-to-fine: solve at twice the voxel edge, then only near the coarse surface), "
-                                     "precond (full with --precondition)"),
+                                     "precond (full with --precondition); default full,prefactored,fast,fbp "
+                                     "(validation: default,admm,fbp)"),
     scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
     scaling: bool = typer.Option(False, "--scaling", help="also time P against pixels, voxels and time bins"),
 ):
@@ -29,6 +34,9 @@ def bench(
     from nlospipe.errors import SettingsError
     from nlospipe.stages.bench import CONFIGS, bandwidth_lines, run_bench, save
 
+    if workload == "validation":
+        return _validation(output, configs, scenes, validation_dir)
+    configs = configs or "full,prefactored,fast,fbp"
     chosen = tuple(c.strip() for c in configs.split(",") if c.strip())
     unknown = [c for c in chosen if c not in CONFIGS]
     if unknown or not chosen:
@@ -64,3 +72,33 @@ def bench(
                           f"{r['matrix_mb']:.0f}", f"{r['build_s']:.2f}", f"{r['forward_s']:.3f}", f"{r['adjoint_s']:.3f}")
         console.print(scale)
     console.print(f"wrote {json_path} and {png_path}")
+
+
+def _validation(output: Path, configs: str | None, scenes: str | None, folder: Path | None) -> None:
+    """``bench validation``: the table of :func:`nlospipe.stages.validation.run_validation`."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from nlospipe.cli.display import RichProgress
+    from nlospipe.stages.bench import save_json
+    from nlospipe.stages.validation import CONFIGS, SCENES, run_validation
+
+    chosen = tuple(c.strip() for c in (configs or ",".join(CONFIGS)).split(",") if c.strip())
+    scene_list = tuple(s.strip() for s in scenes.split(",")) if scenes else SCENES
+    result = run_validation(output, chosen, scene_list, folder, RichProgress())
+    json_path = output / "validation" / "bench.json"
+    save_json(result, json_path)
+    console = Console(stderr=False, width=160, highlight=False)
+    table = Table(title=f"nlospipe bench validation on {result.machine}")
+    for column in ("scene", "config", "solver", "model s", "solve s", "peak MB", "recall 10 cm", "false pos",
+                   "signed median m", "oracle recall", "oracle false pos"):
+        table.add_column(column, justify="right")
+    for row in result.rows:
+        m = row["metrics"]
+        fmt = lambda v, spec: "-" if v is None or v != v else format(v, spec)  # noqa: E731
+        table.add_row(row["scene"], row["config"], row["solver"], fmt(row["seconds_model"], ".1f"),
+                      fmt(row["seconds_solve"], ".1f"), fmt(row["peak_rss_mb"], ".0f"), fmt(m["recall_10cm"], ".2f"),
+                      fmt(m["false_positive_rate"], ".3f"), fmt(m["depth_signed_median_m"], "+.3f"),
+                      fmt(m["oracle_recall_10cm"], ".2f"), fmt(m["oracle_false_positive_rate"], ".3f"))
+    console.print(table)
+    console.print(f"wrote {json_path}")

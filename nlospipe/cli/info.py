@@ -45,7 +45,14 @@ def info(
         console.print(f"  setting {key} = {value}")
     for ref in record.get("inputs") or []:
         console.print(f"  input {ref['kind']} {ref['path']} (id {ref['id'][:8]}, {str(ref['checksum'])[:19]}...)")
+    convergence = (record.get("metadata") or {}).get("convergence")
+    if isinstance(convergence, dict):
+        console.print(f"  convergence: {convergence.get('solver')}, {convergence.get('iterations')} iterations, "
+                      f"{'converged' if convergence.get('converged') else 'stopped at its iteration limit'}, "
+                      f"relative data residual {convergence.get('relative_residual', float('nan')):.3f}")
     for key, value in (record.get("metadata") or {}).items():
+        if key == "convergence":
+            continue
         if not isinstance(value, (dict, list)) or len(json.dumps(value)) < 100:
             console.print(f"  {key}: {value}")
     table = Table(title="arrays", show_lines=False)

@@ -10,8 +10,10 @@ import typer
 
 from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, user_errors
 
-THRESHOLD_HELP = ("detection threshold on a column's peak value (albedo x covered fraction; a white board "
-                  "filling a voxel face reads about 0.8)")
+THRESHOLD_HELP = ("absolute detection threshold on a column's peak value (albedo x covered fraction; a white "
+                  "board filling a voxel face reads about 0.8 on a calibrated rig); default: relative detection")
+RELATIVE_HELP = ("relative detection threshold: a column is detected when its peak value reaches this fraction "
+                 "of the volume's reference (the 99th percentile of the column peaks); used unless --threshold")
 
 
 @user_errors
@@ -44,10 +46,17 @@ def reconstruct(
     heightfield: bool = typer.Option(True, "--heightfield/--no-heightfield", help="the omega height-field prior"),
     nonnegative: bool = typer.Option(True, "--nonnegative/--signed", help="constrain v >= 0"),
     rounds: int = typer.Option(3, "--irl1-rounds", help="IRL1 re-weighting rounds (paper: 3)"),
-    max_iter: int = typer.Option(None, "--max-iter", help="ADMM iterations per IRL1 round at most"),
+    max_iter: int = typer.Option(None, "--max-iter", help="iterations at most: ADMM per IRL1 round (default 30), "
+                                 "NNLS in all (default 100)"),
     precondition: bool = typer.Option(False, "--precondition/--no-precondition", help="solve for the column-normalised "
                                       "volume w = ||P e_j|| v / max ||P e_j|| (Jacobi preconditioning; see docs/reconstruct.md)"),
     variant: str = typer.Option("exact", "--variant", help="exact (standard ADMM v-step, default) or linearized (paper Alg. 1)"),
+    solver_name: str = typer.Option("auto", "--solver", help="admm (the paper's ADMM + IRL1 and priors), nnls "
+                                    "(non-negative least squares, FISTA) or auto: nnls where depth is sampled finer "
+                                    "than the voxel edge (time-resolved transients), admm otherwise"),
+    depth_substeps: int = typer.Option(0, "--depth-substeps", help="split each voxel's depth into N steps (columns "
+                                       "unchanged); 0: auto, one step per time-resolution step of path "
+                                       "(max(bin, pulse) x c; 1 on PMD rigs)"),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Reconstruct the hidden volume (albedo x coverage per voxel) with ADMM + IRL1 (paper Alg. 1)."""
@@ -56,6 +65,7 @@ def reconstruct(
     from nlospipe.cli.display import RichProgress, console
     from nlospipe.errors import SettingsError
     from nlospipe.solvers.admm import ADMMSettings
+    from nlospipe.solvers.nnls import NNLSSettings
     from nlospipe.stages.reconstruct import ReconstructSettings, reconstruct as run
 
     if kernel not in ("linear", "gaussian"):
@@ -68,11 +78,13 @@ def reconstruct(
         raise SettingsError("--pixel-bin must be 0 (auto) or positive")
     solver = ADMMSettings()
     changes = {k: v for k, v in (("tv_weight", tv_weight), ("l1_weight", l1_weight), ("max_iter", max_iter)) if v is not None}
+    nnls_changes = {k: v for k, v in (("l1_weight", l1_weight), ("max_iter", max_iter)) if v is not None}
     try:
         solver = replace(solver, heightfield=heightfield, nonnegative=nonnegative, irl1_rounds=rounds,
                          variant=variant, precondition=precondition, **changes)
+        nnls = NNLSSettings(**nnls_changes)
     except ValueError as exc:
-        raise SettingsError(str(exc)) from exc
+        raise SettingsError(str(exc).replace("max_iter", "--max-iter").replace("l1_weight", "--l1")) from exc
     if whiten < 0:
         raise SettingsError("--whiten must be >= 0")
     if not 0 <= prune < 1:
@@ -83,8 +95,9 @@ def reconstruct(
         raise SettingsError("--time-blur must be >= 0 ns")
     settings = ReconstructSettings(voxel_size_m=voxel_size, pixel_bin=pixel_bin, kernel=kernel, operator=operator,
                                    max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
-                                   time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine)
-    path = run(input, output, calibration, settings, solver, overwrite, RichProgress())
+                                   time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine,
+                                   depth_substeps=depth_substeps, solver=solver_name)
+    path = run(input, output, calibration, settings, solver, overwrite, RichProgress(), nnls)
     console.print(f"wrote volume store {path}")
 
 
@@ -93,15 +106,29 @@ def render(
     volume: Path = typer.Argument(..., help="volume store"),
     output: Path = typer.Option(..., "-o", "--output", help="folder for the TIFF, PNG and PLY files"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
+    relative: float = typer.Option(0.2, "--relative", help=RELATIVE_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace existing figures in the folder"),
 ):
     """Write depth (metres) and albedo maps as 32-bit TIFF and PNG, and the surface as PLY."""
     from nlospipe.cli.display import console
     from nlospipe.stages.render import render as run
-    from nlospipe.stages.surface import DEFAULT_THRESHOLD
 
-    files = run(volume, output, DEFAULT_THRESHOLD if threshold is None else threshold, overwrite)
-    console.print(f"wrote {len(files)} files to {output}")
+    _check_detection(threshold, relative)
+    files, maps = run(volume, output, threshold, overwrite, relative)
+    console.print(f"wrote {len(files)} files to {output}: {int(maps.detected.sum())} columns detected "
+                  f"(threshold {maps.threshold:.4g})")
+    if not maps.detected.any():
+        console.print("[yellow]warning[/]: no column is detected, so the depth map is empty; the volume may hold no "
+                      "signal, or try a lower --relative (or --threshold)")
+
+
+def _check_detection(threshold: float | None, relative: float) -> None:
+    from nlospipe.errors import SettingsError
+
+    if threshold is not None and not (math.isfinite(threshold) and threshold >= 0):
+        raise SettingsError(f"--threshold must be a number >= 0, got {threshold}")
+    if not (0 < relative <= 1):
+        raise SettingsError(f"--relative must be in (0, 1], got {relative}")
 
 
 @user_errors
@@ -109,6 +136,7 @@ def evaluate(
     volume: Path = typer.Argument(..., help="volume store"),
     truth: Path = typer.Option(..., "--truth", help="simulated capture or transient store with ground truth"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
+    relative: float = typer.Option(0.2, "--relative", help=RELATIVE_HELP),
     as_json: bool = typer.Option(False, "--json", help="print the metrics as one JSON object"),
     against: Path = typer.Option(None, "--against", help="another volume store on the same grid (e.g. the joint "
                                  "reconstruction): also report the median depth difference (m) where both detect"),
@@ -118,9 +146,9 @@ def evaluate(
 
     from nlospipe.cli.display import console
     from nlospipe.stages.evaluate import evaluate as run
-    from nlospipe.stages.surface import DEFAULT_THRESHOLD
 
-    metrics = run(volume, truth, DEFAULT_THRESHOLD if threshold is None else threshold, against)
+    _check_detection(threshold, relative)
+    metrics = run(volume, truth, threshold, against, relative)
     if as_json:
         typer.echo(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}))
         return

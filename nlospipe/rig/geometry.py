@@ -114,15 +114,46 @@ def laser_spot_normal(rig: Rig) -> np.ndarray:
     return unit(rig.settings.wall.normal)
 
 
-def volume_grid(rig: Rig, voxel_size_m: float | None = None) -> VoxelGrid:
-    """Cubic voxels tiling the rig's hidden-volume box (the box is shrunk to whole voxels, centred)."""
+def volume_grid(rig: Rig, voxel_size_m: float | None = None, depth_substeps: int = 1) -> VoxelGrid:
+    """Voxels tiling the rig's hidden-volume box (the box is shrunk to whole voxels, centred).
+
+    Square columns of edge ``voxel_size_m`` (None: the rig's); along depth (z) each voxel edge is
+    split into ``depth_substeps`` steps of ``edge / depth_substeps`` (1: cubic voxels), so the
+    columns stay the same while a surface's depth is sampled finer (:func:`auto_depth_substeps`).
+    """
+    if not (isinstance(depth_substeps, (int, np.integer)) and depth_substeps >= 1):
+        raise SettingsError(f"depth substeps must be a positive integer, got {depth_substeps!r}")
     vol = rig.settings.volume
     size = voxel_size_m or vol.voxel_size_m
     lo, hi = np.asarray(vol.min_corner, float), np.asarray(vol.max_corner, float)
     counts = np.maximum(1, np.floor((hi - lo) / size + 1e-9).astype(int))
     used = counts * size
     start = lo + 0.5 * (hi - lo - used) + 0.5 * size
-    return VoxelGrid(tuple(float(s) for s in start), (float(size),) * 3, (int(counts[2]), int(counts[1]), int(counts[0])))
+    dz = size / int(depth_substeps)
+    start[2] = lo[2] + 0.5 * (hi[2] - lo[2] - used[2]) + 0.5 * dz
+    return VoxelGrid(tuple(float(s) for s in start), (float(size), float(size), float(dz)),
+                     (int(counts[2]) * int(depth_substeps), int(counts[1]), int(counts[0])))
+
+
+MAX_DEPTH_SUBSTEPS = 8
+"""Upper bound of :func:`auto_depth_substeps` (the operator grows linearly with it)."""
+
+
+def auto_depth_substeps(voxel_size_m: float, time_resolution_ns: float) -> int:
+    """Depth steps per voxel edge that put a depth sample every time-resolution step of path.
+
+    A surface between two depth samples ``dz`` apart is represented by splitting its value over
+    both, which spreads its arrival over about ``2 dz`` of path (the laser leg and the wall leg
+    both lengthen with depth). Where the data resolve less path than the voxel edge
+    (``c dt < edge``, ``dt`` the time resolution: the larger of the bin width and the pulse), that
+    split misplaces arrivals by several bins; on independent renders (1 cm bins, 5 cm voxels:
+    docs/reconstruct.md) it was the largest model error: the true volume left 85 % of the letters
+    capture unexplained with cubic voxels and 22 % with 1 cm depth steps.
+    Returns ``ceil(edge / (c dt))``, at least 1 and at most :data:`MAX_DEPTH_SUBSTEPS`; on PMD rigs
+    (a 2.5 ns pulse: 75 cm of path) it is 1, the cubic grid.
+    """
+    path_per_step = C_LIGHT_M_PER_NS * float(time_resolution_ns)
+    return int(min(MAX_DEPTH_SUBSTEPS, max(1, np.ceil(voxel_size_m / path_per_step - 1e-6))))
 
 
 def path_length_m(laser_origin, laser_spot, points, wall_points, camera_position) -> np.ndarray:

@@ -129,15 +129,8 @@ def _run_config(args) -> dict:
             volume = coarse.refinement.combine(volume)
     t_solve = time.perf_counter() - t1
     truth = truth_for(open_store(capture), problem.grid)
-    if config == "fbp":
-        # FBP output has arbitrary units: read it with the threshold at the same fraction of its
-        # maximum as the default threshold is of a full white voxel (0.1 of about 0.8)
-        from nlospipe.stages.surface import DEFAULT_THRESHOLD
-
-        threshold = DEFAULT_THRESHOLD / 0.8 * float(volume.max()) if volume.max() > 0 else 1.0
-    else:
-        from nlospipe.stages.surface import DEFAULT_THRESHOLD as threshold
-    metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"], threshold)
+    # every configuration is read with the default (relative) detection, as a user would
+    metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"])
     op_info = problem.info["operator"]
     t_coarse = 0.0 if coarse is None else coarse.record["seconds"]
     return {"config": config, "seconds_prefactor": t_prefactor, "seconds_coarse": t_coarse,
@@ -383,19 +376,26 @@ def run_bench(workload: str, out_dir: str | Path, configs=CONFIGS, scenes=None, 
     return result
 
 
+def _clean(value):
+    """JSON-able copy: non-finite floats become None."""
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _clean(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_clean(v) for v in value]
+    return value
+
+
+def save_json(result, json_path: Path) -> None:
+    """Write a result dataclass as JSON (non-finite numbers as null)."""
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(_clean(asdict(result)), indent=2))
+
+
 def save(result: BenchResult, json_path: Path, png_path: Path | None) -> None:
     """Write the result as JSON and (optionally) a PNG plot of median depth error against time."""
-    def clean(value):
-        if isinstance(value, float) and not np.isfinite(value):
-            return None
-        if isinstance(value, dict):
-            return {k: clean(v) for k, v in value.items()}
-        if isinstance(value, list):
-            return [clean(v) for v in value]
-        return value
-
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(clean(asdict(result)), indent=2))
+    save_json(result, json_path)
     if png_path is None:
         return
     import matplotlib

@@ -1,7 +1,16 @@
 """``evaluate``: compare a reconstructed volume with the ground truth of a simulated capture.
 
-Metrics (columns are the volume grid's (y, x) columns; "occupied" columns have a true
-surface covering at least half of them, "empty" columns none at all):
+Metrics (columns are the volume grid's (y, x) columns; "occupied" columns hold a true surface
+at their centre (for our simulator: covering at least half of them), "empty" columns are all the
+others). The headline numbers, as a user sees them with the default detection:
+
+* ``recall_10cm``: fraction of all occupied columns that are detected with their peak depth
+  within 10 cm of the truth;
+* ``false_positive_rate``: fraction of the empty columns that are detected;
+* ``depth_signed_median_m``: median of ``peak depth - true depth`` over the detected occupied
+  columns (a systematic bias shows here; NaN when none is detected).
+
+Further metrics:
 
 * depth error ``|peak depth - true depth|`` over occupied columns: mean, median, 90th
   percentile, fraction within 5 cm and within 15 cm, and the signed mean (bias);
@@ -23,10 +32,11 @@ import numpy as np
 
 from nlospipe.errors import NlosError
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import DEFAULT_THRESHOLD, surface_maps
+from nlospipe.stages.surface import DEFAULT_RELATIVE, surface_maps
 from nlospipe.stores.store import open_store
 
-EMPTY_COVERAGE = 0.0
+GOOD_DEPTH_M = 0.10
+"""A detected occupied column counts towards ``recall_10cm`` when its depth error is at most this."""
 
 
 def _boundary(mask: np.ndarray) -> np.ndarray:
@@ -48,12 +58,19 @@ def edge_error_m(true_mask: np.ndarray, found_mask: np.ndarray, grid: VoxelGrid)
 
 
 def compare(volume: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray, truth_albedo: np.ndarray,
-            truth_coverage: np.ndarray, threshold: float = DEFAULT_THRESHOLD) -> dict:
-    """All metrics of the module docstring as a plain dict (NaN where undefined)."""
-    maps = surface_maps(volume, grid, threshold)
+            truth_coverage: np.ndarray, threshold: float | None = None, relative: float = DEFAULT_RELATIVE) -> dict:
+    """All metrics of the module docstring as a plain dict (NaN where undefined); detection with the
+    absolute ``threshold`` when given, else ``relative`` (:func:`nlospipe.stages.surface.detection_threshold`)."""
+    maps = surface_maps(volume, grid, threshold, relative)
     occupied = np.isfinite(truth_depth)
-    empty = truth_coverage <= EMPTY_COVERAGE
-    out: dict = {"threshold": threshold, "occupied_columns": int(occupied.sum()), "empty_columns": int(empty.sum())}
+    empty = ~occupied
+    out: dict = {"threshold": maps.threshold, "occupied_columns": int(occupied.sum()),
+                 "empty_columns": int(empty.sum())}
+    found = occupied & maps.detected
+    signed_found = maps.peak_depth_m[found] - truth_depth[found]
+    out["recall_10cm"] = float((np.abs(signed_found) <= GOOD_DEPTH_M).sum() / occupied.sum()) if occupied.any() else math.nan
+    out["false_positive_rate"] = float(maps.detected[empty].mean()) if empty.any() else math.nan
+    out["depth_signed_median_m"] = float(np.median(signed_found)) if found.any() else math.nan
     if occupied.any():
         signed = maps.peak_depth_m[occupied] - truth_depth[occupied]
         error = np.abs(signed)
@@ -74,15 +91,22 @@ def compare(volume: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray, truth_
                     "recall", "albedo_scale", "albedo_rel_error", "edge_error_m"):
             out[key] = math.nan
     out["false_positive_columns"] = int((maps.detected & empty).sum())
-    out["false_positive_rate"] = float(maps.detected[empty].mean()) if empty.any() else math.nan
     out["detected_columns"] = int(maps.detected.sum())
     return out
 
 
+def same_columns(a: VoxelGrid, b: VoxelGrid) -> bool:
+    """Whether two grids have the same (y, x) columns (their depth sampling may differ)."""
+    return (a.shape[1:] == b.shape[1:] and np.allclose(a.origin[:2], b.origin[:2], atol=1e-9)
+            and np.allclose(a.voxel_size[:2], b.voxel_size[:2], atol=1e-12))
+
+
 def truth_for(truth_store, grid: VoxelGrid) -> dict[str, np.ndarray]:
-    """Ground truth on ``grid``: the stored maps if their grid matches, else re-derived from the scene."""
+    """Ground truth on ``grid``'s columns: the stored maps if their grid has the same columns, else
+    re-derived from the scene."""
     depth = truth_store.array("truth/depth_m")
-    if depth.shape == grid.shape[1:] and truth_store.metadata.get("grid") == grid.to_dict():
+    stored = truth_store.metadata.get("grid")
+    if depth.shape == grid.shape[1:] and stored is not None and same_columns(VoxelGrid.from_dict(stored), grid):
         return {name: truth_store.array(f"truth/{name}") for name in ("depth_m", "albedo", "coverage")}
     settings = truth_store.settings
     if "scene" not in settings:
@@ -96,7 +120,7 @@ def truth_for(truth_store, grid: VoxelGrid) -> dict[str, np.ndarray]:
 
 
 def agreement(volume: np.ndarray, reference: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray | None = None,
-              threshold: float = DEFAULT_THRESHOLD) -> dict:
+              threshold: float | None = None, relative: float = DEFAULT_RELATIVE) -> dict:
     """How closely two volumes on one grid agree in depth (e.g. pre-factored against joint).
 
     Over the columns where both detect a surface: their count ``agreement_columns`` and the median
@@ -104,7 +128,7 @@ def agreement(volume: np.ndarray, reference: np.ndarray, grid: VoxelGrid, truth_
     same median over those of them that hold a true surface (``agreement_surface_*``), so columns
     where both volumes show only noise do not decide the number.
     """
-    a, b = surface_maps(volume, grid, threshold), surface_maps(reference, grid, threshold)
+    a, b = surface_maps(volume, grid, threshold, relative), surface_maps(reference, grid, threshold, relative)
     both = a.detected & b.detected
     gap = np.abs(a.peak_depth_m - b.peak_depth_m)
     out: dict = {"agreement_columns": int(both.sum()), "reference_detected_columns": int(b.detected.sum())}
@@ -117,8 +141,8 @@ def agreement(volume: np.ndarray, reference: np.ndarray, grid: VoxelGrid, truth_
     return out
 
 
-def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float = DEFAULT_THRESHOLD,
-             against: str | Path | None = None) -> dict:
+def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float | None = None,
+             against: str | Path | None = None, relative: float = DEFAULT_RELATIVE) -> dict:
     """Metrics of a volume store against the ``truth/`` group of a capture or transient store
     (and, with ``against``, its depth agreement with another volume store on the same grid)."""
     volume_store = open_store(volume_path, "volume")
@@ -128,13 +152,14 @@ def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float =
     grid = VoxelGrid.from_dict(volume_store.metadata["grid"])
     truth = truth_for(truth_store, grid)
     metrics = compare(volume_store.array("volume"), grid, truth["depth_m"], truth["albedo"], truth["coverage"],
-                      threshold)
+                      threshold, relative)
     if against is not None:
         reference = open_store(against, "volume")
         if reference.metadata.get("grid") != volume_store.metadata.get("grid"):
             raise NlosError(f"{str(against)!r} is on another voxel grid than {str(volume_path)!r}; "
                             f"reconstruct both with the same --voxel-size to compare them")
-        metrics |= agreement(volume_store.array("volume"), reference.array("volume"), grid, truth["depth_m"], threshold)
+        metrics |= agreement(volume_store.array("volume"), reference.array("volume"), grid, truth["depth_m"],
+                             threshold, relative)
     metrics["scene"] = truth_store.settings.get("scene")
     metrics["seconds_solve"] = volume_store.metadata.get("seconds_solve")
     metrics["seconds_model"] = volume_store.metadata.get("seconds_model")

@@ -115,11 +115,23 @@ def valid_pixels(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 class Support:
     """What the scene's geometry can reach: the time bins ``bins`` (slice) any (patch, voxel)
     path lands in (one bin of margin each side), and the voxels ``active`` whose strongest
-    geometry weight reaches ``prune`` times the grid's strongest (None: all)."""
+    geometry weight reaches ``prune`` times the grid's strongest (None: all); ``first_ns`` and
+    ``last_ns`` the earliest and latest arrival of any pair (ns; NaN when none reaches)."""
 
     bins: slice
     active: np.ndarray | None
     pruned_voxels: int
+    first_ns: float = float("nan")
+    last_ns: float = float("nan")
+
+    def quiet_bins(self, time_ns: np.ndarray) -> np.ndarray:
+        """Bins of ``time_ns`` (ns) more than one bin before the first or after the last arrival:
+        no path reaches them, so they hold only noise and ambient light."""
+        time_ns = np.asarray(time_ns, float)
+        if not np.isfinite(self.first_ns) or len(time_ns) < 2:
+            return np.zeros(len(time_ns), bool)
+        step = float(time_ns[1] - time_ns[0])
+        return (time_ns < self.first_ns - step) | (time_ns > self.last_ns + step)
 
 
 def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray, crop_time: bool = True,
@@ -169,7 +181,7 @@ def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray
         keep = g_max >= prune * g_max.max()
         pruned = int((~keep).sum())
         active = keep.reshape(grid.shape) if pruned else None
-    return Support(bins, active, pruned)
+    return Support(bins, active, pruned, t_min / C_LIGHT_M_PER_NS, t_max / C_LIGHT_M_PER_NS)
 
 
 def transport_geometry(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray,

@@ -19,15 +19,17 @@ from nlospipe.errors import NlosError, SettingsError, StoreError
 from nlospipe.grid import VoxelGrid
 from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig, rig_from_dict
-from nlospipe.rig.geometry import volume_grid
+from nlospipe.rig.geometry import MAX_DEPTH_SUBSTEPS, auto_depth_substeps, laser_spot_normal, volume_grid
 from nlospipe.solvers.admm import ADMMSettings, solve_irl1
 from nlospipe.solvers.linop import Compose, Linop
-from nlospipe.stages import model, refine
+from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
+from nlospipe.stages import data_support, model, refine
 from nlospipe.stages.refine import Refinement
 from nlospipe.stores.store import Store, check_output_path, create_store, open_store
 
 
 TIME_MODELS = ("auto", "weighted", "response", "blur", "none")
+SOLVERS = ("auto", "admm", "nnls")
 
 
 @dataclass(frozen=True)
@@ -45,7 +47,16 @@ class ReconstructSettings:
     FWHM ``time_blur_fwhm_ns``, :func:`time_blur_matrix`; None: the rig's laser pulse width) or
     ``none`` (``i ~ P v``); ``coarse_factor`` N > 1 first solves at N times the voxel edge and then
     models only the fine voxels near the coarse surface (:func:`coarse_to_fine`); 1: off; 0: auto
-    (2 for voxel edges up to 2.5 cm, else off: :func:`nlospipe.stages.refine.auto_coarse_factor`)."""
+    (2 for voxel edges up to 2.5 cm, else off: :func:`nlospipe.stages.refine.auto_coarse_factor`);
+    ``depth_substeps`` N splits each voxel's depth into N steps (columns unchanged); 0: auto, one
+    step per time-resolution step of path (:func:`nlospipe.rig.geometry.auto_depth_substeps`; 1 on PMD rigs);
+    ``solver``: ``admm`` (the paper's ADMM + IRL1 with its priors, :mod:`nlospipe.solvers.admm`),
+    ``nnls`` (non-negative least squares, :mod:`nlospipe.solvers.nnls`) or ``auto``: nnls where the
+    depth is sampled finer than the voxel edge (time-resolved data such as imported renders), admm
+    otherwise (:func:`choose_solver`; docs/reconstruct.md says which measurements chose it);
+    ``data_support`` models only the voxels whose arrivals the transient holds signal for
+    (:mod:`nlospipe.stages.data_support`): ``on``, ``off`` or ``auto`` (on for transient input
+    with depth substeps above 1)."""
 
     voxel_size_m: float | None = None
     pixel_bin: int = 0
@@ -58,8 +69,18 @@ class ReconstructSettings:
     prune: float = 1e-3
     time_model: str = "auto"
     coarse_factor: int = 0
+    depth_substeps: int = 0
+    solver: str = "auto"
+    data_support: str = "auto"
 
     def __post_init__(self):
+        if self.data_support not in ("auto", "on", "off"):
+            raise SettingsError(f"data support must be auto, on or off, got {self.data_support!r}")
+        if self.solver not in SOLVERS:
+            raise SettingsError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        if not (isinstance(self.depth_substeps, int) and 0 <= self.depth_substeps <= MAX_DEPTH_SUBSTEPS):
+            raise SettingsError(f"depth substeps must be an integer from 0 (auto) to {MAX_DEPTH_SUBSTEPS}, "
+                                f"got {self.depth_substeps!r}")
         if not (isinstance(self.coarse_factor, int) and 0 <= self.coarse_factor <= 8):
             raise SettingsError(f"coarse factor must be an integer from 0 (auto), 1 (off) to 8, "
                                 f"got {self.coarse_factor!r}")
@@ -197,6 +218,16 @@ def transient_metric(noise_gain: np.ndarray, response: np.ndarray, delta: float)
     return (q[:, keep] / np.sqrt(mu[keep])).T
 
 
+def choose_solver(name: str, depth_substeps: int) -> str:
+    """The solver ``auto`` stands for: ``nnls`` when the grid samples depth finer than its voxel edge
+    (``depth_substeps > 1``), else ``admm``. On the independent renders (fine depth) the plain
+    non-negative fit found more of the objects with fewer phantom columns than ADMM with the
+    paper's priors on the same grid; on PMD rigs (cubic voxels) ADMM is the measured default."""
+    if name != "auto":
+        return name
+    return "nnls" if depth_substeps > 1 else "admm"
+
+
 @dataclass
 class Problem:
     """Everything the solver needs: operator ``A`` (volume -> data), ``data``, and where it came from."""
@@ -234,9 +265,9 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     is not cached."""
     source = open_store(input_path, ("transient", "capture"))
     rig = rig_of(source)
-    grid = volume_grid(rig, settings.voxel_size_m)
+    edge = settings.voxel_size_m or rig.settings.volume.voxel_size_m
     inputs = [source]
-    pixel_bin = settings.pixel_bin or model.auto_bin(rig, grid.voxel_size[0])
+    pixel_bin = settings.pixel_bin or model.auto_bin(rig, edge)
     info = {"input_kind": source.kind, "pixel_bin": pixel_bin}
     if source.kind == "transient":
         if calibration_path is not None:
@@ -272,6 +303,10 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         bad = saturated.reshape(len(pixel_index), -1).any(axis=1)
         info["saturated_pixels"] = int(bad.sum())
         values[bad] = np.nan
+    resolution_ns = max(float(np.median(np.diff(time_ns))), rig.settings.laser.pulse_fwhm_ns)
+    substeps = settings.depth_substeps or auto_depth_substeps(edge, resolution_ns)
+    grid = volume_grid(rig, edge, substeps)
+    info["depth_substeps"] = substeps
     finite = np.all(np.isfinite(values), axis=1)
     info["masked_pixels"] = int((~finite).sum())
     if not finite.any():
@@ -280,16 +315,39 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     patches = model.wall_patches(rig, pixel_index, points, normals, pixel_bin)
     data, counts = patches.average(np.where(finite[:, None], values, 0.0), finite)
     margin = 3.0 * rig.settings.laser.pulse_fwhm_ns / 2.3548 if settings.kernel == "gaussian" else 0.0
-    reach = model.support(rig, patches, grid, time_ns, settings.crop_time, settings.prune, margin)
+    # the geometry's support on the cubic voxels (the depth steps of one voxel share its weights to
+    # within a fraction of a voxel), repeated over the depth steps
+    reach = model.support(rig, patches, volume_grid(rig, edge, 1), time_ns, settings.crop_time, settings.prune, margin)
+    if substeps > 1 and reach.active is not None:
+        reach = replace(reach, active=np.repeat(reach.active, substeps, axis=0))
     info["time_bins"] = [int(reach.bins.start), int(reach.bins.stop)]
     info["pruned_voxels"] = reach.pruned_voxels
     time_ns = np.asarray(time_ns)[reach.bins]
     if correlation is not None:
         correlation = correlation[:, reach.bins]
     voxels = reach.active if active is None else (active if reach.active is None else active & reach.active)
+    carve = settings.data_support == "on" or (settings.data_support == "auto" and correlation is None
+                                              and substeps > 1)
+    if carve:
+        if correlation is not None:
+            raise SettingsError("--data-support applies to transient input only (a capture's data are not "
+                                "time-resolved)")
+        fitted = data[:, reach.bins]
+        level = data_support.signal_level(fitted, reach.quiet_bins(time_ns))
+        with progress.task("data support", total=1) as advance:
+            allowed = data_support.data_support_fine(
+                fitted, time_ns, patches.points, patches.normals, grid, substeps, rig.settings.laser.origin,
+                rig.settings.laser.spot, laser_spot_normal(rig), rig.settings.camera.position, level,
+                candidates=voxels)
+            advance(1)
+        voxels = allowed
+        info["data_support_voxels"] = int(allowed.sum())
+        info["signal_level"] = level
+        progress.note(f"data support: {int(allowed.sum())} of {grid.size} voxels have signal at their arrival times")
     geom = model.transport_geometry(rig, patches, grid, time_ns, settings.kernel, voxels)
-    cache = (Path(input_path).resolve().parent / "operators" if settings.operator == "sparse" and active is None
-             else None)
+    # a P restricted by the data (coarse-to-fine, data support) is the input's own: not cached
+    cache = (Path(input_path).resolve().parent / "operators"
+             if settings.operator == "sparse" and active is None and not carve else None)
     p_op, op_info = model.build_operator(geom, settings.operator, cache, settings.max_memory_gb, progress)
     info["operator"] = op_info
     # an empty patch (all pixels masked) gets zero weight: zero its data and its rows
@@ -355,7 +413,8 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     coarse_edge = factor * fine.voxel_size[0]
     pixel_bin = settings.pixel_bin or model.auto_bin(rig, fine.voxel_size[0])
     problem = load_problem(input_path, calibration_path,
-                           replace(settings, voxel_size_m=coarse_edge, pixel_bin=pixel_bin, coarse_factor=1), progress)
+                           replace(settings, voxel_size_m=coarse_edge, pixel_bin=pixel_bin, coarse_factor=1,
+                                   depth_substeps=1), progress)
     with progress.task(f"coarse solve ({coarse_edge * 100:g} cm voxels)", total=solver.irl1_rounds * solver.max_iter) as advance:
         result = solve_irl1(problem.data_op, problem.data, solver, callback=lambda record: advance(1),
                             column_norms=problem.column_norms)
@@ -372,25 +431,49 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     return CoarseStage(refined, norm_max, record)
 
 
+def relative_residual(problem: Problem, volume: np.ndarray) -> float:
+    """``||A v - b|| / ||b||`` of a volume on the problem's grid (NaN for empty data)."""
+    b_norm = float(np.linalg.norm(problem.data))
+    if b_norm == 0:
+        return float("nan")
+    return float(np.linalg.norm(problem.data_op.forward(np.asarray(volume, np.float32)) - problem.data)) / b_norm
+
+
 def reconstruct(input_path: str | Path, output: str | Path, calibration_path: str | Path | None = None,
                 settings: ReconstructSettings = ReconstructSettings(), solver: ADMMSettings = ADMMSettings(),
-                overwrite: bool = False, progress=QUIET) -> Path:
+                overwrite: bool = False, progress=QUIET, nnls: NNLSSettings = NNLSSettings()) -> Path:
     """Reconstruct a volume store from a transient store, or a capture plus a calibration store
-    (after the coarse stage of :func:`coarse_to_fine` when ``settings.coarse_factor`` asks for one)."""
+    (after the coarse stage of :func:`coarse_to_fine` when ``settings.coarse_factor`` asks for one),
+    with the solver :func:`choose_solver` picks (``solver`` settings for ADMM, ``nnls`` for NNLS)."""
     output = check_output_path(output, overwrite)
     coarse = coarse_to_fine(input_path, calibration_path, settings, solver, progress)
     t0 = time.perf_counter()
-    problem = load_problem(input_path, calibration_path, settings, progress,
+    # coarse-to-fine refines cubic voxels (its fine grid is the cubic one)
+    problem = load_problem(input_path, calibration_path,
+                           settings if coarse is None else replace(settings, depth_substeps=1), progress,
                            active=None if coarse is None else coarse.refinement.active)
     t_model = time.perf_counter() - t0
-    total = solver.irl1_rounds * solver.max_iter
-    with progress.task("ADMM + IRL1", total=total) as advance:
-        def show(record):
-            advance(1, status=f"round {record.round + 1} it {record.iteration} obj {record.objective:.4g} "
-                              f"r {record.primal_residual:.2e} s {record.dual_residual:.2e}")
+    method = choose_solver(settings.solver, problem.info["depth_substeps"])
+    if method == "nnls":
+        with progress.task("NNLS (FISTA)", total=nnls.max_iter) as advance:
+            def show_nnls(record):
+                advance(1, status=f"it {record.iteration} residual {record.primal_residual:.3f} "
+                                  f"change {record.dual_residual:.1e}")
 
-        result = solve_irl1(problem.data_op, problem.data, solver, callback=show, column_norms=problem.column_norms,
-                            column_norm_max=None if coarse is None else coarse.column_norm_max)
+            result = solve_nnls(problem.data_op, problem.data, problem.column_norms, nnls, callback=show_nnls)
+    else:
+        total = solver.irl1_rounds * solver.max_iter
+        with progress.task("ADMM + IRL1", total=total) as advance:
+            def show(record):
+                advance(1, status=f"round {record.round + 1} it {record.iteration} obj {record.objective:.4g} "
+                                  f"r {record.primal_residual:.2e} s {record.dual_residual:.2e}")
+
+            result = solve_irl1(problem.data_op, problem.data, solver, callback=show,
+                                column_norms=problem.column_norms,
+                                column_norm_max=None if coarse is None else coarse.column_norm_max)
+    convergence = {"solver": method, "iterations": len(result.history),
+                   "converged": bool(all(result.converged_rounds)),
+                   "relative_residual": relative_residual(problem, result.volume)}
     volume = result.volume if coarse is None else coarse.refinement.combine(result.volume)
     t_solve = time.perf_counter() - t0 - t_model
     history = result.history
@@ -404,14 +487,17 @@ def reconstruct(input_path: str | Path, output: str | Path, calibration_path: st
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "operator_norm": result.operator_norm,
         "data_scale": result.data_scale,
+        "convergence": convergence,
     }
     if coarse is not None:
         metadata["coarse_to_fine"] = coarse.record
-    if not all(result.converged_rounds):
+    if method == "admm" and not all(result.converged_rounds):
         progress.note("note: ADMM reached --max-iter before its residual tolerances in round(s) "
                       f"{[i + 1 for i, c in enumerate(result.converged_rounds) if not c]}")
+    progress.note(f"{method}: {convergence['iterations']} iterations, relative data residual "
+                  f"{convergence['relative_residual']:.3f}")
     with create_store(output, "volume", rig=problem.rig.to_dict(),
-                      settings={"model": asdict(settings), "solver": asdict(solver)},
+                      settings={"model": asdict(settings), "solver": asdict(solver), "nnls": asdict(nnls)},
                       inputs=problem.inputs, metadata=metadata, overwrite=overwrite) as out:
         out.put("volume", volume)
         out.put("objective", np.array([h.objective for h in history]))

@@ -25,7 +25,7 @@ import numpy as np
 
 from nlospipe.errors import OutputExistsError
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import DEFAULT_THRESHOLD, SurfaceMaps, surface_maps
+from nlospipe.stages.surface import DEFAULT_RELATIVE, SurfaceMaps, surface_maps
 from nlospipe.stores.store import open_store
 
 FILES = ("depth_peak.tif", "depth_expected.tif", "albedo.tif", "confidence.tif", "depth_peak.png",
@@ -73,9 +73,10 @@ def write_ply(path: Path, maps: SurfaceMaps, grid: VoxelGrid) -> int:
     return len(lines)
 
 
-def render(volume_path: str | Path, output_dir: str | Path, threshold: float = DEFAULT_THRESHOLD,
-           overwrite: bool = False) -> list[Path]:
-    """Write the figures of a volume store into ``output_dir`` (see the module docstring)."""
+def render(volume_path: str | Path, output_dir: str | Path, threshold: float | None = None,
+           overwrite: bool = False, relative: float = DEFAULT_RELATIVE) -> tuple[list[Path], SurfaceMaps]:
+    """Write the figures of a volume store into ``output_dir`` (see the module docstring); detection
+    with the absolute ``threshold`` when given, else ``relative``. Returns the files and the maps."""
     import tifffile
 
     store = open_store(volume_path, "volume")
@@ -85,12 +86,12 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float = D
     if existing and not overwrite:
         raise OutputExistsError(f"{str(out)!r} already holds {', '.join(existing)}; pass --overwrite to replace them")
     out.mkdir(parents=True, exist_ok=True)
-    maps = surface_maps(store.array("volume"), grid, threshold)
+    maps = surface_maps(store.array("volume"), grid, threshold, relative)
     z = grid.axes[2]
     depth_limits = (float(z[0]), float(z[-1]))
     peak = np.where(maps.detected, maps.peak_depth_m, np.nan).astype(np.float32)
     albedo = np.where(maps.detected, maps.albedo, 0.0).astype(np.float32)
-    meta = {"threshold": threshold, "volume": str(volume_path), "volume_id": store.id}
+    meta = {"threshold": maps.threshold, "volume": str(volume_path), "volume_id": store.id}
     for name, data in (("depth_peak.tif", peak), ("depth_expected.tif", maps.expected_depth_m),
                        ("albedo.tif", albedo), ("confidence.tif", maps.confidence)):
         tmp = out / f".{name}.tmp"
@@ -106,4 +107,4 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float = D
     _figure(out / "albedo.png", _image(maps.albedo), confident, grid, "albedo x coverage (unitless)",
             "albedo at the strongest peak", (0.0, max(top, 1e-6)))
     write_ply(out / "surface.ply", maps, grid)
-    return [out / name for name in FILES]
+    return [out / name for name in FILES], maps

@@ -13,11 +13,16 @@ wall plane):
   albedo sampled at the strongest peak; a surface between two voxel centres splits its
   value between them, so the neighbours are included).
 
-A column is *detected* when its confidence reaches ``threshold`` (absolute, same units).
+A column is *detected* when its confidence reaches the detection threshold
+(:func:`detection_threshold`): by default ``relative`` times the volume's reference confidence (the
+99th percentile of the column confidences), so detection follows the data whatever its units
+(imported renders, uncalibrated rigs, fewer frames); an absolute ``threshold`` (same units as
+``v``) is kept for calibrated rigs.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +30,24 @@ import numpy as np
 from nlospipe.grid import VoxelGrid
 
 DEFAULT_THRESHOLD = 0.1
-"""Detection threshold on a column's peak value: a surface of albedo x coverage of about 0.1."""
+"""Absolute detection threshold on a column's peak value: a surface of albedo x coverage of about 0.1
+(for volumes in calibrated units; the default detection is relative, :data:`DEFAULT_RELATIVE`)."""
+
+DEFAULT_RELATIVE = 0.2
+"""Default relative detection threshold: a column is detected at 0.2 of the reference confidence."""
+
+REFERENCE_PERCENTILE = 99.0
+"""The reference confidence is this percentile of the column confidences (robust to a few hot voxels)."""
+
+
+def detection_threshold(confidence: np.ndarray, threshold: float | None = None,
+                        relative: float = DEFAULT_RELATIVE) -> float:
+    """The absolute threshold a column's confidence must reach: ``threshold`` when given, else
+    ``relative * percentile(confidence, 99)`` (``inf`` when that is not positive: nothing detected)."""
+    if threshold is not None:
+        return float(threshold)
+    reference = float(np.percentile(confidence, REFERENCE_PERCENTILE)) if confidence.size else 0.0
+    return relative * reference if reference > 0 else math.inf
 
 
 @dataclass(frozen=True)
@@ -35,10 +57,13 @@ class SurfaceMaps:
     albedo: np.ndarray
     confidence: np.ndarray
     detected: np.ndarray
+    threshold: float
 
 
-def surface_maps(volume: np.ndarray, grid: VoxelGrid, threshold: float = DEFAULT_THRESHOLD) -> SurfaceMaps:
-    """The per-column maps of the module docstring, each (ny, nx) float32 (detected: bool)."""
+def surface_maps(volume: np.ndarray, grid: VoxelGrid, threshold: float | None = None,
+                 relative: float = DEFAULT_RELATIVE) -> SurfaceMaps:
+    """The per-column maps of the module docstring, each (ny, nx) float32 (detected: bool), and the
+    absolute threshold used (``threshold``, or ``relative`` times the reference: :func:`detection_threshold`)."""
     volume = np.asarray(volume, np.float64)
     nz = volume.shape[0]
     z = grid.axes[2]
@@ -58,6 +83,7 @@ def surface_maps(volume: np.ndarray, grid: VoxelGrid, threshold: float = DEFAULT
         expected = np.where(mass > 0, (positive * z[:, None, None]).sum(axis=0) / mass, np.nan)
     albedo = (np.maximum(confidence, 0) + np.where(peak_index > 0, np.maximum(lower, 0), 0)
               + np.where(peak_index < nz - 1, np.maximum(upper, 0), 0))
-    detected = confidence >= threshold
+    used = detection_threshold(confidence, threshold, relative)
+    detected = confidence >= used
     return SurfaceMaps(peak_depth.astype(np.float32), expected.astype(np.float32), albedo.astype(np.float32),
-                       confidence.astype(np.float32), detected)
+                       confidence.astype(np.float32), detected, used)

@@ -1,0 +1,132 @@
+r"""Non-negative least squares by accelerated projected gradient (FISTA), Jacobi-preconditioned.
+
+Problem, for a data operator ``A`` (volume -> data) and data ``b``:
+
+.. math::
+
+    \min_{v \ge 0} \tfrac12 \|A v - b\|^2 \;[+\ \theta \|D v\|_1]
+
+solved in the column-normalised variable ``w = D v / R``, ``D = diag(||A e_j||)`` and ``R`` the
+largest column norm, so every column of ``A D^{-1} R`` has norm ``R``: one step size then suits
+voxels near the wall and far from it (``||A e_j||`` falls as about ``1/r^4``), and the optional L1
+term ``theta ||w||_1`` penalises each voxel's contribution to the data, not its albedo. Voxels no
+data sees (zero columns) stay zero.
+
+FISTA (Beck and Teboulle 2009) with step ``1 / L``, ``L = ||A D^{-1} R||^2`` from the power method
+(with a 2 % margin, the power method's estimate being a lower bound), and adaptive restart
+(O'Donoghue and Candes 2015: the momentum is reset when the step goes against the gradient), so
+the iteration is monotone in practice. Stops when ``||w_k - w_{k-1}|| <= tol ||w_k||`` or after
+``max_iter`` iterations.
+
+Scale: ``b`` is divided by ``||b||_inf`` before the solve and the result multiplied back, and
+``theta`` is relative to ``||(A D^{-1} R)^T b||_inf`` (the weight at which ``w = 0`` is optimal), so
+the same settings give the same volume, up to the data's scale, for data of any units.
+
+Why this solver for time-resolved transients: with a depth sampling as fine as the data's time
+resolution (:func:`nlospipe.rig.geometry.auto_depth_substeps`) the model explains the
+independent renders of ``../shared/validation`` to 6-10 % (time blur of 1 cm), and the plain
+non-negative fit found the objects there better than the paper's priors did on the same model
+(docs/reconstruct.md has the numbers).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from nlospipe.solvers.admm import ADMMResult, IterationRecord
+from nlospipe.solvers.linop import Linop
+from nlospipe.solvers.power import operator_norm_squared
+from nlospipe.strict import field_spec
+
+
+@dataclass(frozen=True, kw_only=True)
+class NNLSSettings:
+    """``max_iter`` iterations at most, ``tol`` relative change at which to stop, ``l1_weight`` theta
+    relative to the weight at which the empty volume is optimal (0: plain NNLS)."""
+
+    max_iter: int = field_spec(100, lo=1, hi=100000, doc="iterations at most")
+    tol: float = field_spec(1e-3, lo=0.0, hi=1.0, doc="relative change of w at which to stop")
+    l1_weight: float = field_spec(0.0, lo=0.0, hi=1.0, doc="L1 weight on the column-normalised volume, relative")
+
+    def __post_init__(self):
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise ValueError(f"max_iter must be a positive integer, got {self.max_iter!r}")
+        if not (0.0 <= self.tol < 1.0):
+            raise ValueError(f"tol must be in [0, 1), got {self.tol!r}")
+        if not (0.0 <= self.l1_weight <= 1.0):
+            raise ValueError(f"l1_weight must be in [0, 1], got {self.l1_weight!r}")
+
+
+def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
+               settings: NNLSSettings = NNLSSettings(), callback=None, rng_seed: int = 0) -> ADMMResult:
+    """The module's problem; returns the volume ``v`` (units of ``A``) and an iteration record per
+    iteration (``objective`` = ``0.5 ||A v - b||^2`` on the normalised data, ``primal_residual`` =
+    ``||A v - b|| / ||b||``, ``dual_residual`` = the relative change of ``w``)."""
+    data = np.asarray(data, np.float32)
+    if not np.all(np.isfinite(data)):
+        raise ValueError("solve_nnls: data contains NaN or inf; mask those samples first")
+    shape = data_op.ishape
+    norms = np.asarray(column_norms, np.float64).reshape(shape)
+    result = ADMMResult(np.zeros(shape, np.float32))
+    scale = float(np.abs(data).max())
+    if scale == 0.0 or norms.max() <= 0:
+        result.converged_rounds = [True]
+        return result
+    support = norms > 0
+    to_v = np.where(support, norms.max() / np.where(support, norms, 1.0), 0.0).astype(np.float32)
+    b = data / np.float32(scale)
+    b_norm = float(np.linalg.norm(b))
+
+    def forward(w):
+        return data_op.forward(w * to_v)
+
+    def adjoint(r):
+        return data_op.adjoint(r) * to_v
+
+    class _Normalised(Linop):
+        def __init__(self):
+            super().__init__(data_op.oshape, shape, np.float32)
+
+        def _forward(self, w):
+            return forward(w)
+
+        def _adjoint(self, r):
+            return adjoint(r)
+
+    lipschitz = 1.02 * operator_norm_squared(_Normalised(), iterations=30, tol=1e-4, rng=rng_seed)
+    result.operator_norm = float(np.sqrt(lipschitz))
+    result.data_scale = scale
+    step = np.float32(1.0 / lipschitz)
+    threshold = np.float32(settings.l1_weight * float(adjoint(b).max()) / lipschitz)
+    w = np.zeros(shape, np.float32)
+    y = w.copy()
+    momentum = 1.0
+    converged = False
+    for iteration in range(1, settings.max_iter + 1):
+        start = time.perf_counter()
+        residual = forward(y) - b
+        gradient = adjoint(residual)
+        w_new = np.maximum(y - step * gradient - threshold, 0.0).astype(np.float32)
+        change = w_new - w
+        if np.vdot(y - w_new, change) > 0:  # adaptive restart: the step went uphill
+            momentum = 1.0
+        momentum_new = 0.5 * (1.0 + np.sqrt(1.0 + 4.0 * momentum * momentum))
+        y = (w_new + ((momentum - 1.0) / momentum_new) * change).astype(np.float32)
+        momentum = momentum_new
+        w_norm = float(np.linalg.norm(w_new))
+        relative_change = float(np.linalg.norm(change)) / w_norm if w_norm > 0 else 0.0
+        w = w_new
+        misfit = float(np.linalg.norm(residual))
+        result.history.append(IterationRecord(0, iteration, 0.5 * misfit**2, misfit / b_norm, relative_change, 0,
+                                              time.perf_counter() - start, 0.0))
+        if callback is not None:
+            callback(result.history[-1])
+        if iteration > 1 and relative_change <= settings.tol:
+            converged = True
+            break
+    result.converged_rounds = [converged]
+    result.volume = (w * to_v * np.float32(scale)).astype(np.float32)
+    return result

@@ -1,0 +1,163 @@
+"""``nlospipe bench validation``: accuracy and speed on independent renders (``../shared/validation``).
+
+The validation set holds transient captures rendered by Mitsuba 3 + mitransient (a renderer that
+shares no code or model with ours) in the paper rig's geometry, as y-tal HDF5 files with a
+ground-truth depth and albedo map each (its README). For every scene this bench
+
+1. imports the file (``nlospipe import tal``, 5 cm voxels over the paper rig's box, the truth map
+   on the volume's columns), once; the import is kept for later runs;
+2. runs each configuration on it, in a child process (own peak memory), timing model and solve:
+
+   ``default``  ``reconstruct`` with every setting at its default (what a user gets);
+   ``admm``     the same model solved with the paper's ADMM + IRL1 and priors (``--solver admm``);
+   ``fbp``      the baseline: filtered backprojection on the same model and data
+                (:func:`nlospipe.stages.bench.filtered_backprojection`);
+
+3. scores each volume as a user sees it: with the default detection
+   (:func:`nlospipe.stages.evaluate.compare`: ``recall_10cm`` over all occupied 5 cm columns,
+   ``false_positive_rate`` over the empty ones, the signed median depth error), and, for
+   comparison with the peers' numbers in the validation README (scored at their best threshold),
+   also at the oracle threshold that maximises ``recall_10cm - false_positive_rate``.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import resource
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from nlospipe.errors import NlosError, SettingsError
+from nlospipe.progress import QUIET
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_DIR = ROOT.parent / "shared" / "validation"
+"""Where the validation set lies beside a checkout (``../shared/validation``)."""
+
+SCENES = ("boards", "tilted", "sphere", "letters")
+VOLUME = (-1.25, -0.75, 1.5, 0.25, 0.75, 3.5)
+"""The paper rig's hidden-volume box (metres), the box the validation README scores on."""
+VOXEL_M = 0.05
+CONFIGS = ("default", "admm", "fbp")
+
+
+def validation_files(folder: str | Path | None, scenes=SCENES) -> dict[str, tuple[Path, Path]]:
+    """``{scene: (SCENE.hdf5, SCENE.truth.npz)}`` in ``folder`` (default :data:`DEFAULT_DIR`);
+    an error naming the folder when a file is missing."""
+    folder = Path(folder) if folder is not None else DEFAULT_DIR
+    files = {}
+    for scene in scenes:
+        capture, truth = folder / f"{scene}.hdf5", folder / f"{scene}.truth.npz"
+        if not capture.exists() or not truth.exists():
+            raise NlosError(f"validation scene {scene!r}: {capture} or {truth} is missing (the validation set lives "
+                            f"in ../shared/validation beside the checkout; pass --validation-dir)")
+        files[scene] = (capture, truth)
+    return files
+
+
+def oracle_scores(volume: np.ndarray, grid, truth_depth: np.ndarray, steps: int = 100) -> dict:
+    """Recall at 10 cm and false-positive rate at the absolute threshold (``steps`` levels between 0
+    and the largest column peak) that maximises their difference: the scoring of the peers in the
+    validation README."""
+    from nlospipe.stages.evaluate import GOOD_DEPTH_M
+    from nlospipe.stages.surface import surface_maps
+
+    maps = surface_maps(volume, grid, 0.0)
+    occupied = np.isfinite(truth_depth)
+    good_depth = occupied & (np.abs(maps.peak_depth_m - truth_depth) <= GOOD_DEPTH_M)
+    top = float(maps.confidence.max())
+    best = {"oracle_recall_10cm": 0.0, "oracle_false_positive_rate": 0.0, "oracle_threshold": top}
+    if top <= 0 or not occupied.any() or occupied.all():
+        return best
+    score = -np.inf
+    for level in np.linspace(0.0, top, steps + 1)[1:]:
+        detected = maps.confidence >= level
+        recall = float((detected & good_depth).sum() / occupied.sum())
+        false_rate = float(detected[~occupied].mean())
+        if recall - false_rate > score:
+            score = recall - false_rate
+            best = {"oracle_recall_10cm": recall, "oracle_false_positive_rate": false_rate,
+                    "oracle_threshold": float(level)}
+    return best
+
+
+def _run_config(args) -> dict:
+    """Child process: one configuration on one imported scene."""
+    config, transient = args
+    from nlospipe.solvers.admm import ADMMSettings, solve_irl1
+    from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
+    from nlospipe.stages.bench import filtered_backprojection
+    from nlospipe.stages.evaluate import compare, truth_for
+    from nlospipe.stages.reconstruct import ReconstructSettings, choose_solver, load_problem, relative_residual
+    from nlospipe.stores.store import open_store
+
+    settings = ReconstructSettings()
+    if config == "admm":
+        settings = replace(settings, solver="admm")
+    t0 = time.perf_counter()
+    problem = load_problem(transient, None, settings)
+    t_model = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    method = "fbp" if config == "fbp" else choose_solver(settings.solver, problem.info["depth_substeps"])
+    iterations = 0
+    if method == "fbp":
+        volume = filtered_backprojection(problem.data_op, problem.data)
+    elif method == "nnls":
+        result = solve_nnls(problem.data_op, problem.data, problem.column_norms, NNLSSettings())
+        volume, iterations = result.volume, len(result.history)
+    else:
+        result = solve_irl1(problem.data_op, problem.data, ADMMSettings(), column_norms=problem.column_norms)
+        volume, iterations = result.volume, len(result.history)
+    t_solve = time.perf_counter() - t1
+    truth = truth_for(open_store(transient), problem.grid)
+    metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"])
+    metrics |= oracle_scores(volume, problem.grid, truth["depth_m"])
+    return {"config": config, "solver": method, "seconds_model": t_model, "seconds_solve": t_solve,
+            "seconds_total": t_model + t_solve, "iterations": iterations,
+            "relative_residual": relative_residual(problem, volume) if method != "fbp" else None,
+            "depth_substeps": problem.info["depth_substeps"], "pixel_bin": problem.info["pixel_bin"],
+            "operator_nnz": problem.info["operator"].get("nnz"),
+            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "metrics": metrics}
+
+
+@dataclass
+class ValidationResult:
+    machine: str
+    folder: str
+    rows: list[dict] = field(default_factory=list)
+    import_s: dict = field(default_factory=dict)
+
+
+def run_validation(out_dir: str | Path, configs=CONFIGS, scenes=SCENES, folder: str | Path | None = None,
+                   progress=QUIET) -> ValidationResult:
+    """Import every scene (once) and run every configuration on it (module docstring)."""
+    from nlospipe.stages.bench import machine_description
+    from nlospipe.stages.interchange import import_tal
+
+    unknown = [c for c in configs if c not in CONFIGS]
+    if unknown or not configs:
+        raise SettingsError(f"unknown validation configuration(s) {unknown}; choose from {', '.join(CONFIGS)}")
+    files = validation_files(folder, scenes)
+    out = Path(out_dir) / "validation"
+    out.mkdir(parents=True, exist_ok=True)
+    result = ValidationResult(machine_description(), str(Path(folder or DEFAULT_DIR).resolve()))
+    context = mp.get_context("fork")
+    with progress.task("bench validation", total=len(files) * len(configs)) as advance:
+        for scene, (capture, truth) in files.items():
+            transient = out / f"transient-{scene}.zarr"
+            t = time.perf_counter()
+            if not transient.exists():
+                import_tal(capture, transient, VOLUME, VOXEL_M, truth)
+            result.import_s[scene] = time.perf_counter() - t
+            for config in configs:
+                with context.Pool(1) as pool:
+                    row = pool.apply(_run_config, ((config, str(transient)),))
+                row["scene"] = scene
+                result.rows.append(row)
+                m = row["metrics"]
+                advance(1, status=f"{scene} {config}: {row['seconds_total']:.1f} s, recall {m['recall_10cm']:.2f}, "
+                                  f"false positives {m['false_positive_rate']:.2f}")
+    return result

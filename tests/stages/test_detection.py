@@ -1,0 +1,96 @@
+"""Detection that follows the data (relative threshold), the user-facing metrics, and depth substeps."""
+
+import math
+
+import numpy as np
+import pytest
+
+from nlospipe.grid import VoxelGrid
+from nlospipe.rig.config import load_rig
+from nlospipe.rig.geometry import auto_depth_substeps, volume_grid
+from nlospipe.stages.evaluate import compare, same_columns
+from nlospipe.stages.surface import detection_threshold, surface_maps
+
+from pathlib import Path
+
+RIGS = Path(__file__).resolve().parents[2] / "calib" / "rigs"
+GRID = VoxelGrid((0.0, 0.0, 1.0), (0.05, 0.05, 0.05), (10, 6, 8))
+
+
+def _volume_with_board(depth_index=4, value=0.8, noise=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    volume = noise * rng.random(GRID.shape)
+    volume[depth_index, 1:4, 2:6] = value
+    return volume.astype(np.float32)
+
+
+def _truth(depth_index=4):
+    z = GRID.axes[2]
+    depth = np.full(GRID.shape[1:], np.nan)
+    depth[1:4, 2:6] = z[depth_index]
+    albedo = np.where(np.isfinite(depth), 1.0, 0.0)
+    return depth, albedo, np.isfinite(depth).astype(float)
+
+
+def test_relative_detection_does_not_depend_on_units():
+    volume = _volume_with_board(noise=0.05)
+    reference = surface_maps(volume, GRID)
+    for factor in (1e-6, 1e-3, 1e3):
+        scaled = surface_maps(volume * np.float32(factor), GRID)
+        assert np.array_equal(scaled.detected, reference.detected)
+        assert scaled.threshold == pytest.approx(reference.threshold * factor, rel=1e-5)
+    assert reference.detected[1:4, 2:6].all() and reference.detected.sum() == 12
+
+
+def test_absolute_threshold_is_kept_for_calibrated_rigs():
+    volume = _volume_with_board()
+    maps = surface_maps(volume, GRID, threshold=0.9)
+    assert maps.threshold == 0.9 and not maps.detected.any()
+
+
+def test_an_empty_volume_detects_nothing():
+    assert detection_threshold(np.zeros((3, 3))) == math.inf
+    assert not surface_maps(np.zeros(GRID.shape, np.float32), GRID).detected.any()
+
+
+def test_compare_reports_recall_false_positives_and_signed_depth():
+    depth, albedo, coverage = _truth(4)
+    volume = _volume_with_board(depth_index=5)  # one 5 cm step too deep: within 10 cm
+    volume[7, 5, 0] = 0.8  # one phantom column
+    metrics = compare(volume, GRID, depth, albedo, coverage)
+    assert metrics["recall_10cm"] == 1.0
+    empty = int((~np.isfinite(depth)).sum())
+    assert metrics["false_positive_rate"] == pytest.approx(1 / empty)
+    assert metrics["depth_signed_median_m"] == pytest.approx(0.05, abs=1e-6)
+    far = _volume_with_board(depth_index=8)  # 20 cm too deep: detected but not within 10 cm
+    assert compare(far, GRID, depth, albedo, coverage)["recall_10cm"] == 0.0
+
+
+def test_compare_with_nothing_detected_has_no_depth_bias():
+    depth, albedo, coverage = _truth()
+    metrics = compare(np.zeros(GRID.shape, np.float32), GRID, depth, albedo, coverage)
+    assert metrics["recall_10cm"] == 0.0 and metrics["detected_columns"] == 0
+    assert math.isnan(metrics["depth_signed_median_m"])
+
+
+def test_depth_substeps_keep_the_columns_and_refine_depth():
+    rig = load_rig(RIGS / "paper.toml")
+    cubic, fine = volume_grid(rig, 0.05), volume_grid(rig, 0.05, 5)
+    assert same_columns(cubic, fine)
+    assert fine.shape == (cubic.shape[0] * 5,) + cubic.shape[1:]
+    assert fine.voxel_size[2] == pytest.approx(0.01)
+    # the fine depth samples tile the same depth range
+    assert fine.axes[2][0] - fine.voxel_size[2] / 2 == pytest.approx(cubic.axes[2][0] - 0.025)
+    assert fine.axes[2][-1] + fine.voxel_size[2] / 2 == pytest.approx(cubic.axes[2][-1] + 0.025)
+    with pytest.raises(Exception, match="substeps"):
+        volume_grid(rig, 0.05, 0)
+
+
+@pytest.mark.parametrize("edge, resolution_ns, expected", [
+    (0.05, 2.5, 1),            # PMD rig: 2.5 ns pulse
+    (0.05, 0.01 / 0.299792458, 5),  # 1 cm bins (the validation renders)
+    (0.05, 0.001, 8),          # capped
+    (0.10, 0.33, 2),
+])
+def test_auto_depth_substeps(edge, resolution_ns, expected):
+    assert auto_depth_substeps(edge, resolution_ns) == expected

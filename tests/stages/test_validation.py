@@ -1,0 +1,88 @@
+"""Reconstruction on independent renders (../shared/validation, Mitsuba 3 + mitransient).
+
+The default pipeline (import tal, reconstruct with every default, the default detection) must
+find the objects of two validation scenes with few phantom columns, beat filtered backprojection
+of the same data, and give the same depth map whatever the data's units. The floors are this
+session's measurements less a margin (docs/benchmarks.md, `nlospipe bench validation`); the whole
+set is benchmarked, not tested, to keep CI short.
+"""
+
+import numpy as np
+import pytest
+
+from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
+from nlospipe.stages.bench import filtered_backprojection
+from nlospipe.stages.evaluate import compare, truth_for
+from nlospipe.stages.interchange import import_tal
+from nlospipe.stages.reconstruct import ReconstructSettings, load_problem, reconstruct
+from nlospipe.stages.surface import surface_maps
+from nlospipe.stages.validation import DEFAULT_DIR, VOLUME, VOXEL_M
+from nlospipe.stores.store import open_store
+
+pytestmark = pytest.mark.skipif(not (DEFAULT_DIR / "letters.hdf5").exists(),
+                                reason=f"validation set not found at {DEFAULT_DIR} (it lives in ../shared)")
+
+# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.89 / 0.12 and 0.84 / 0.10
+FLOORS = {"letters": (0.85, 0.15), "boards": (0.80, 0.13)}
+
+
+@pytest.fixture(scope="module")
+def imported(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("validation")
+    paths = {}
+    for scene in FLOORS:
+        paths[scene] = folder / f"{scene}.zarr"
+        import_tal(DEFAULT_DIR / f"{scene}.hdf5", paths[scene], VOLUME, VOXEL_M, DEFAULT_DIR / f"{scene}.truth.npz")
+    return paths
+
+
+@pytest.mark.parametrize("scene", sorted(FLOORS))
+def test_default_reconstruction_finds_the_objects(imported, tmp_path, scene):
+    volume = reconstruct(imported[scene], tmp_path / "v.zarr")
+    store = open_store(volume, "volume")
+    assert store.metadata["convergence"]["solver"] == "nnls"
+    assert store.metadata["model"]["depth_substeps"] == 5
+    from nlospipe.stages.evaluate import evaluate
+
+    metrics = evaluate(volume, imported[scene])
+    recall, false_rate = FLOORS[scene]
+    assert metrics["recall_10cm"] >= recall
+    assert metrics["false_positive_rate"] <= false_rate
+    assert abs(metrics["depth_signed_median_m"]) <= 0.025
+
+
+@pytest.mark.parametrize("scene", sorted(FLOORS))
+def test_beats_filtered_backprojection_on_the_same_data(imported, scene):
+    problem = load_problem(imported[scene], None, ReconstructSettings())
+    truth = truth_for(open_store(imported[scene]), problem.grid)
+    ours = solve_nnls(problem.data_op, problem.data, problem.column_norms).volume
+    fbp = filtered_backprojection(problem.data_op, problem.data)
+    score = {}
+    for name, volume in (("ours", ours), ("fbp", fbp)):
+        m = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"])
+        score[name] = m["recall_10cm"] - m["false_positive_rate"]
+    assert score["ours"] > score["fbp"] + 0.2
+
+
+def test_the_depth_map_does_not_depend_on_the_data_units(imported):
+    problem = load_problem(imported["letters"], None, ReconstructSettings())
+    settings = NNLSSettings(max_iter=40)
+    base = surface_maps(solve_nnls(problem.data_op, problem.data, problem.column_norms, settings).volume, problem.grid)
+    for factor in (1e-3, 1e3):
+        volume = solve_nnls(problem.data_op, problem.data * np.float32(factor), problem.column_norms, settings).volume
+        maps = surface_maps(volume, problem.grid)
+        assert np.array_equal(maps.detected, base.detected)
+        same = maps.detected
+        np.testing.assert_allclose(maps.peak_depth_m[same], base.peak_depth_m[same], atol=1e-4)
+
+
+def test_the_data_support_keeps_the_true_surfaces(imported):
+    """Every occupied column keeps a voxel within 2 cm of its true depth in the carved model."""
+    full = load_problem(imported["boards"], None, ReconstructSettings())
+    truth = truth_for(open_store(imported["boards"]), full.grid)
+    support = np.asarray(full.column_norms > 0)
+    z = full.grid.axes[2]
+    occupied = np.argwhere(np.isfinite(truth["depth_m"]))
+    near = [support[np.abs(z - truth["depth_m"][iy, ix]) <= 0.02, iy, ix].any() for iy, ix in occupied]
+    assert np.mean(near) == 1.0
+    assert full.info["data_support_voxels"] < 0.1 * full.grid.size
