@@ -307,6 +307,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     substeps = settings.depth_substeps or auto_depth_substeps(edge, resolution_ns)
     grid = volume_grid(rig, edge, substeps)
     info["depth_substeps"] = substeps
+    info["time_step_ns"] = float(np.median(np.diff(time_ns)))
     finite = np.all(np.isfinite(values), axis=1)
     info["masked_pixels"] = int((~finite).sum())
     if not finite.any():

@@ -10,8 +10,9 @@ ground-truth depth and albedo map each (its README). For every scene this bench
 
    ``default``  ``reconstruct`` with every setting at its default (what a user gets);
    ``admm``     the same model solved with the paper's ADMM + IRL1 and priors (``--solver admm``);
-   ``fbp``      the baseline: filtered backprojection on the same model and data
-                (:func:`nlospipe.stages.bench.filtered_backprojection`);
+   ``fbp``      the baseline: filtered backprojection of the same data
+                (:func:`nlospipe.stages.bench.filtered_backprojection`) on the classic model: cubic
+                5 cm voxels, every voxel the geometry reaches (no depth substeps, no data support);
 
 3. scores each volume as a user sees it: with the default detection
    (:func:`nlospipe.stages.evaluate.compare`: ``recall_10cm`` over all occupied 5 cm columns,
@@ -97,6 +98,8 @@ def _run_config(args) -> dict:
     settings = ReconstructSettings()
     if config == "admm":
         settings = replace(settings, solver="admm")
+    if config == "fbp":
+        settings = replace(settings, depth_substeps=1, data_support="off")
     t0 = time.perf_counter()
     problem = load_problem(transient, None, settings)
     t_model = time.perf_counter() - t0
