@@ -14,8 +14,10 @@ def prefactor(
     capture: Path = typer.Argument(..., help="capture store (PMD measurements per pixel)"),
     calibration: Path = typer.Option(None, "--calibration", help="calibration store (from 'nlospipe calibrate')"),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
-    method: str = typer.Option("heide2013", "--method", help="heide2013 (Huber priors, primal-dual), lin2014 "
-                                                              "(windowed inverse Fourier) or tikhonov (SVD)"),
+    method: str = typer.Option("tikhonov", "--method", help="tikhonov (SVD, GCV-chosen lambda; default: its "
+                                                             "weighted transient reconstructs as the joint C P solve, "
+                                                             "docs/benchmarks.md), heide2013 (Huber priors, "
+                                                             "primal-dual) or lin2014 (windowed inverse Fourier)"),
     iterations: int = typer.Option(50, "--iterations", help="heide2013: primal-dual iterations"),
     lambda_t: float = typer.Option(5.0, "--lambda-t", help="heide2013: weight of the temporal Huber prior"),
     lambda_s: float = typer.Option(0.3, "--lambda-s", help="heide2013: weight of the spatial Huber prior"),

@@ -11,9 +11,11 @@ import typer
 from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, user_errors
 
 THRESHOLD_HELP = ("absolute detection threshold on a column's peak value (albedo x covered fraction; a white "
-                  "board filling a voxel face reads about 0.8 on a calibrated rig); default: relative detection")
+                  "board filling a voxel face reads about 0.8 on a calibrated rig); default 0.1 for volumes in "
+                  "calibrated units (PMD rigs)")
 RELATIVE_HELP = ("relative detection threshold: a column is detected when its peak value reaches this fraction "
-                 "of the volume's reference (the 99th percentile of the column peaks); used unless --threshold")
+                 "of the volume's reference (the 99th percentile of the column peaks); default 0.2 for volumes "
+                 "of data in arbitrary units (imported renders); ignored with --threshold")
 
 
 @user_errors
@@ -106,7 +108,7 @@ def render(
     volume: Path = typer.Argument(..., help="volume store"),
     output: Path = typer.Option(..., "-o", "--output", help="folder for the TIFF, PNG and PLY files"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
-    relative: float = typer.Option(0.2, "--relative", help=RELATIVE_HELP),
+    relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace existing figures in the folder"),
 ):
     """Write depth (metres) and albedo maps as 32-bit TIFF and PNG, and the surface as PLY."""
@@ -122,12 +124,12 @@ def render(
                       "signal, or try a lower --relative (or --threshold)")
 
 
-def _check_detection(threshold: float | None, relative: float) -> None:
+def _check_detection(threshold: float | None, relative: float | None) -> None:
     from nlospipe.errors import SettingsError
 
     if threshold is not None and not (math.isfinite(threshold) and threshold >= 0):
         raise SettingsError(f"--threshold must be a number >= 0, got {threshold}")
-    if not (0 < relative <= 1):
+    if relative is not None and not (0 < relative <= 1):
         raise SettingsError(f"--relative must be in (0, 1], got {relative}")
 
 
@@ -136,7 +138,7 @@ def evaluate(
     volume: Path = typer.Argument(..., help="volume store"),
     truth: Path = typer.Option(..., "--truth", help="simulated capture or transient store with ground truth"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
-    relative: float = typer.Option(0.2, "--relative", help=RELATIVE_HELP),
+    relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
     as_json: bool = typer.Option(False, "--json", help="print the metrics as one JSON object"),
     against: Path = typer.Option(None, "--against", help="another volume store on the same grid (e.g. the joint "
                                  "reconstruction): also report the median depth difference (m) where both detect"),

@@ -129,8 +129,12 @@ def _run_config(args) -> dict:
             volume = coarse.refinement.combine(volume)
     t_solve = time.perf_counter() - t1
     truth = truth_for(open_store(capture), problem.grid)
-    # every configuration is read with the default (relative) detection, as a user would
-    metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"])
+    # every configuration is read with the default detection of the rig's calibrated units, as a user
+    # would (FBP's output has arbitrary units: it is read with the relative detection)
+    from nlospipe.stages.surface import default_detection
+
+    detection = default_detection(config != "fbp")
+    metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"], *detection)
     op_info = problem.info["operator"]
     t_coarse = 0.0 if coarse is None else coarse.record["seconds"]
     return {"config": config, "seconds_prefactor": t_prefactor, "seconds_coarse": t_coarse,

@@ -32,7 +32,7 @@ import numpy as np
 
 from nlospipe.errors import NlosError
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import DEFAULT_RELATIVE, surface_maps
+from nlospipe.stages.surface import DEFAULT_RELATIVE, surface_maps, volume_detection
 from nlospipe.stores.store import open_store
 
 GOOD_DEPTH_M = 0.10
@@ -142,7 +142,7 @@ def agreement(volume: np.ndarray, reference: np.ndarray, grid: VoxelGrid, truth_
 
 
 def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float | None = None,
-             against: str | Path | None = None, relative: float = DEFAULT_RELATIVE) -> dict:
+             against: str | Path | None = None, relative: float | None = None) -> dict:
     """Metrics of a volume store against the ``truth/`` group of a capture or transient store
     (and, with ``against``, its depth agreement with another volume store on the same grid)."""
     volume_store = open_store(volume_path, "volume")
@@ -151,6 +151,7 @@ def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float |
         raise NlosError(f"{str(truth_path)!r} holds no ground truth (only simulated stores do)")
     grid = VoxelGrid.from_dict(volume_store.metadata["grid"])
     truth = truth_for(truth_store, grid)
+    threshold, relative = volume_detection(volume_store, threshold, relative)
     metrics = compare(volume_store.array("volume"), grid, truth["depth_m"], truth["albedo"], truth["coverage"],
                       threshold, relative)
     if against is not None:

@@ -445,7 +445,7 @@ def import_tal(path: str | Path, output: str | Path, volume, voxel_size_m: float
     order = np.lexsort((pixel_index[:, 1], pixel_index[:, 0]))  # row-major pixel order, as every store
     step_ns = step_m / C_LIGHT_M_PER_NS
     metadata = {
-        "method": "exact", "source": "tal", "source_file": str(path.resolve()), "source_checksum": _sha256(path),
+        "method": "exact", "source": "tal", "calibrated_units": False, "source_file": str(path.resolve()), "source_checksum": _sha256(path),
         "scene_info": capture.scene_info, "h_format": "T_Sx_Sy" if capture.grid_shape else "T_Si",
         "grid_shape_sx_sy": list(capture.grid_shape) if capture.grid_shape else None,
         "native_delta_t_m": capture.delta_t_m, "t_start_m": capture.t_start_m,

@@ -45,7 +45,7 @@ class PrefactorSettings:
     largest singular value of C; None: chosen by ``tikhonov_rule``, gcv or discrepancy); Lin's
     ``kaiser_beta``; heide2013's settings; ``geometry`` (auto, calibration, rig)."""
 
-    method: str = "heide2013"
+    method: str = "tikhonov"
     tikhonov_lambda: float | None = None
     tikhonov_rule: str = "gcv"
     kaiser_beta: float = 6.0

@@ -489,6 +489,8 @@ def reconstruct(input_path: str | Path, output: str | Path, calibration_path: st
         "operator_norm": result.operator_norm,
         "data_scale": result.data_scale,
         "convergence": convergence,
+        # the units of v: calibrated (albedo x coverage) unless the input's data are in arbitrary units
+        "calibrated_units": bool(problem.inputs[0].metadata.get("calibrated_units", True)),
     }
     if coarse is not None:
         metadata["coarse_to_fine"] = coarse.record

@@ -25,7 +25,7 @@ import numpy as np
 
 from nlospipe.errors import OutputExistsError
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import DEFAULT_RELATIVE, SurfaceMaps, surface_maps
+from nlospipe.stages.surface import SurfaceMaps, surface_maps, volume_detection
 from nlospipe.stores.store import open_store
 
 FILES = ("depth_peak.tif", "depth_expected.tif", "albedo.tif", "confidence.tif", "depth_peak.png",
@@ -74,9 +74,10 @@ def write_ply(path: Path, maps: SurfaceMaps, grid: VoxelGrid) -> int:
 
 
 def render(volume_path: str | Path, output_dir: str | Path, threshold: float | None = None,
-           overwrite: bool = False, relative: float = DEFAULT_RELATIVE) -> tuple[list[Path], SurfaceMaps]:
+           overwrite: bool = False, relative: float | None = None) -> tuple[list[Path], SurfaceMaps]:
     """Write the figures of a volume store into ``output_dir`` (see the module docstring); detection
-    with the absolute ``threshold`` when given, else ``relative``. Returns the files and the maps."""
+    with the absolute ``threshold`` or the ``relative`` one when given, else the volume's default
+    (:func:`nlospipe.stages.surface.volume_detection`). Returns the files and the maps."""
     import tifffile
 
     store = open_store(volume_path, "volume")
@@ -86,7 +87,7 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     if existing and not overwrite:
         raise OutputExistsError(f"{str(out)!r} already holds {', '.join(existing)}; pass --overwrite to replace them")
     out.mkdir(parents=True, exist_ok=True)
-    maps = surface_maps(store.array("volume"), grid, threshold, relative)
+    maps = surface_maps(store.array("volume"), grid, *volume_detection(store, threshold, relative))
     z = grid.axes[2]
     depth_limits = (float(z[0]), float(z[-1]))
     peak = np.where(maps.detected, maps.peak_depth_m, np.nan).astype(np.float32)

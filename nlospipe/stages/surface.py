@@ -14,10 +14,11 @@ wall plane):
   value between them, so the neighbours are included).
 
 A column is *detected* when its confidence reaches the detection threshold
-(:func:`detection_threshold`): by default ``relative`` times the volume's reference confidence (the
-99th percentile of the column confidences), so detection follows the data whatever its units
-(imported renders, uncalibrated rigs, fewer frames); an absolute ``threshold`` (same units as
-``v``) is kept for calibrated rigs.
+(:func:`detection_threshold`): an absolute ``threshold`` (same units as ``v``), or ``relative``
+times the volume's reference confidence (the 99th percentile of the column confidences), which
+follows the data whatever its units. By default (:func:`default_detection`) volumes in
+calibrated units (PMD rigs) are read with the absolute threshold and volumes of data in arbitrary
+units (imported renders) with the relative one.
 """
 
 from __future__ import annotations
@@ -38,6 +39,26 @@ DEFAULT_RELATIVE = 0.2
 
 REFERENCE_PERCENTILE = 99.0
 """The reference confidence is this percentile of the column confidences (robust to a few hot voxels)."""
+
+
+def default_detection(calibrated_units: bool) -> tuple[float | None, float]:
+    """``(threshold, relative)`` of the default detection for a volume: the absolute
+    :data:`DEFAULT_THRESHOLD` where ``v`` is in calibrated units (albedo x coverage: PMD captures and
+    transients of a calibrated rig, whose reconstructions keep a floor of about 0.05-0.09 in every
+    column, so a threshold relative to the volume would detect them all), the relative
+    :data:`DEFAULT_RELATIVE` otherwise (imported renders in arbitrary units)."""
+    return (DEFAULT_THRESHOLD, DEFAULT_RELATIVE) if calibrated_units else (None, DEFAULT_RELATIVE)
+
+
+def volume_detection(store, threshold: float | None = None, relative: float | None = None) -> tuple[float | None, float]:
+    """The detection a volume store is read with: ``threshold`` when given, else ``relative`` when
+    given, else :func:`default_detection` of the units its input recorded (metadata
+    ``calibrated_units``, true unless an import said otherwise)."""
+    if threshold is not None:
+        return threshold, DEFAULT_RELATIVE if relative is None else relative
+    if relative is not None:
+        return None, relative
+    return default_detection(bool(store.metadata.get("calibrated_units", True)))
 
 
 def detection_threshold(confidence: np.ndarray, threshold: float | None = None,

@@ -93,6 +93,7 @@ def _run_config(args) -> dict:
     from nlospipe.stages.bench import filtered_backprojection
     from nlospipe.stages.evaluate import compare, truth_for
     from nlospipe.stages.reconstruct import ReconstructSettings, choose_solver, load_problem, relative_residual
+    from nlospipe.stages.surface import default_detection
     from nlospipe.stores.store import open_store
 
     settings = ReconstructSettings()
@@ -115,8 +116,10 @@ def _run_config(args) -> dict:
         result = solve_irl1(problem.data_op, problem.data, ADMMSettings(), column_norms=problem.column_norms)
         volume, iterations = result.volume, len(result.history)
     t_solve = time.perf_counter() - t1
-    truth = truth_for(open_store(transient), problem.grid)
-    metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"])
+    store = open_store(transient)
+    truth = truth_for(store, problem.grid)
+    detection = default_detection(bool(store.metadata.get("calibrated_units", True)))
+    metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"], *detection)
     metrics |= oracle_scores(volume, problem.grid, truth["depth_m"])
     return {"config": config, "solver": method, "seconds_model": t_model, "seconds_solve": t_solve,
             "seconds_total": t_model + t_solve, "iterations": iterations,

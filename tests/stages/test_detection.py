@@ -94,3 +94,17 @@ def test_depth_substeps_keep_the_columns_and_refine_depth():
 ])
 def test_auto_depth_substeps(edge, resolution_ns, expected):
     assert auto_depth_substeps(edge, resolution_ns) == expected
+
+
+class _Store:
+    def __init__(self, metadata):
+        self.metadata = metadata
+
+
+def test_default_detection_follows_the_units_the_input_recorded():
+    from nlospipe.stages.surface import DEFAULT_RELATIVE, DEFAULT_THRESHOLD, volume_detection
+
+    assert volume_detection(_Store({})) == (DEFAULT_THRESHOLD, DEFAULT_RELATIVE)  # calibrated rigs
+    assert volume_detection(_Store({"calibrated_units": False})) == (None, DEFAULT_RELATIVE)  # imports
+    assert volume_detection(_Store({"calibrated_units": False}), threshold=0.3)[0] == 0.3
+    assert volume_detection(_Store({}), relative=0.5) == (None, 0.5)
