@@ -29,6 +29,7 @@ import math
 import numpy as np
 
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
+from nlospipe.stages.model import wall_legs
 
 NEED_FRACTION = 0.9
 """Fraction of a voxel's patches whose data must hold signal at its arrival time."""
@@ -94,10 +95,8 @@ def data_support(data: np.ndarray, time_ns: np.ndarray, patch_points: np.ndarray
     x_sq = np.einsum("ij,ij->i", x, x)
     for b0 in range(0, n_patches, chunk):
         w = patch_points[b0:b0 + chunk]
-        n_w = patch_normals[b0:b0 + chunk]
-        # |x - w|^2 = |x|^2 - 2 x.w + |w|^2 and (x - w).n_w by matrix products
-        d2 = np.sqrt(np.maximum(x_sq[None, :] - 2.0 * (w @ x.T) + np.einsum("ij,ij->i", w, w)[:, None], 0.0))
-        visible = ((n_w @ x.T) - np.einsum("ij,ij->i", w, n_w)[:, None] > 0) & seen_by_spot[None, :]
+        d2, projection = wall_legs(x, x_sq, w, patch_normals[b0:b0 + chunk])
+        visible = (projection > 0) & seen_by_spot[None, :]
         k = np.rint(((fixed[b0:b0 + chunk, None] + d1[None, :] + d2) / C_LIGHT_M_PER_NS - time_ns[0]) / step)
         inside = visible & (k >= 0) & (k < n_bins)
         rows = np.arange(b0, b0 + len(w))[:, None] * n_bins + np.clip(k, 0, n_bins - 1).astype(np.int64)

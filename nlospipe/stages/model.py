@@ -134,6 +134,18 @@ class Support:
         return (time_ns < self.first_ns - step) | (time_ns > self.last_ns + step)
 
 
+def wall_legs(x: np.ndarray, x_sq: np.ndarray, w: np.ndarray, n_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``|x - w|`` and ``(x - w) . n_w`` for every (patch, point) pair, each (len(w), len(x)).
+
+    ``x`` (M, 3) points with ``x_sq = |x|^2``; ``w``, ``n_w`` (B, 3) patch points and normals. Uses
+    ``|x - w|^2 = |x|^2 - 2 x.w + |w|^2`` by matrix products (float64), several times faster than
+    forming the (B, M, 3) differences."""
+    d_sq = x_sq[None, :] - 2.0 * (w @ x.T) + np.einsum("ij,ij->i", w, w)[:, None]
+    distance = np.sqrt(np.maximum(d_sq, 0.0))
+    projection = (n_w @ x.T) - np.einsum("ij,ij->i", w, n_w)[:, None]
+    return distance, projection
+
+
 def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray, crop_time: bool = True,
             prune: float = 0.0, margin_ns: float = 0.0, pairs_per_chunk: int = 1 << 22) -> Support:
     """Time bins and voxels that can contribute (paper Eqs. 6 and 9 over every pair, in chunks).
@@ -154,13 +166,13 @@ def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray
     t_min, t_max = np.inf, -np.inf
     g_max = np.zeros(len(x))
     chunk = max(1, pairs_per_chunk // len(x))
+    x_sq = np.einsum("ij,ij->i", x, x)
     for b0 in range(0, patches.count, chunk):
-        w = patches.points[b0:b0 + chunk]
-        offset = x[None, :, :] - w[:, None, :]
-        d2 = np.linalg.norm(offset, axis=2)
+        d2, projection = wall_legs(x, x_sq, patches.points[b0:b0 + chunk], patches.normals[b0:b0 + chunk])
         path = fixed[b0:b0 + chunk, None] + d1[None, :] + d2
-        cos_w = np.maximum(np.einsum("bmk,bk->bm", offset, patches.normals[b0:b0 + chunk]) / d2, 0.0)
-        g = cos_l[None, :] * cos_w / (d1[None, :] ** 2 * d2**2)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            g = cos_l[None, :] * np.maximum(projection, 0.0) / (d1[None, :] ** 2 * d2**3)
+        g[~np.isfinite(g)] = 0.0
         reach = g > 0
         if reach.any():
             t_min = min(t_min, float(path[reach].min()))
