@@ -44,7 +44,9 @@ def reconstruct(
                                     "after P; implies --time-model blur under auto (default width: the laser pulse)"),
     whiten: float = typer.Option(3e-2, "--whiten", help="relative regularisation of the whitened C (capture input; 0: off)"),
     tv_weight: float = typer.Option(None, "--tv", help="lambda of the TV prior, relative to ||A^T b||_inf"),
-    l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf"),
+    l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf "
+                                    "(ADMM default 0.05; NNLS default 0, where it must be in [0, 1]: the weight on "
+                                    "the column-normalised volume at which the empty volume is optimal is 1)"),
     heightfield: bool = typer.Option(True, "--heightfield/--no-heightfield", help="the omega height-field prior"),
     nonnegative: bool = typer.Option(True, "--nonnegative/--signed", help="constrain v >= 0"),
     rounds: int = typer.Option(3, "--irl1-rounds", help="IRL1 re-weighting rounds (paper: 3)"),
@@ -59,6 +61,9 @@ def reconstruct(
     depth_substeps: int = typer.Option(0, "--depth-substeps", help="split each voxel's depth into N steps (columns "
                                        "unchanged); 0: auto, one step per time-resolution step of path "
                                        "(max(bin, pulse) x c; 1 on PMD rigs)"),
+    data_support: str = typer.Option("auto", "--data-support", help="transient input: model only the voxels whose "
+                                     "arrival times hold signal in the data for 90 % of the patches that see them: "
+                                     "on, off, or auto (on with depth substeps above 1)"),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Reconstruct the hidden volume (albedo x coverage per voxel) with ADMM + IRL1 (paper Alg. 1)."""
@@ -81,6 +86,8 @@ def reconstruct(
     solver = ADMMSettings()
     changes = {k: v for k, v in (("tv_weight", tv_weight), ("l1_weight", l1_weight), ("max_iter", max_iter)) if v is not None}
     nnls_changes = {k: v for k, v in (("l1_weight", l1_weight), ("max_iter", max_iter)) if v is not None}
+    if solver_name != "nnls" and l1_weight is not None and l1_weight > 1:
+        nnls_changes.pop("l1_weight")  # an ADMM weight; --solver auto would give NNLS its default
     try:
         solver = replace(solver, heightfield=heightfield, nonnegative=nonnegative, irl1_rounds=rounds,
                          variant=variant, precondition=precondition, **changes)
@@ -98,7 +105,7 @@ def reconstruct(
     settings = ReconstructSettings(voxel_size_m=voxel_size, pixel_bin=pixel_bin, kernel=kernel, operator=operator,
                                    max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
                                    time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine,
-                                   depth_substeps=depth_substeps, solver=solver_name)
+                                   depth_substeps=depth_substeps, solver=solver_name, data_support=data_support)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress(), nnls)
     console.print(f"wrote volume store {path}")
 
@@ -152,7 +159,8 @@ def evaluate(
     _check_detection(threshold, relative)
     metrics = run(volume, truth, threshold, against, relative)
     if as_json:
-        typer.echo(json.dumps({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in metrics.items()}))
+        typer.echo(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                               for k, v in metrics.items()}))
         return
     table = Table(title=f"{volume} against {truth}")
     table.add_column("metric")

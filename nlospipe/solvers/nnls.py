@@ -63,8 +63,10 @@ class NNLSSettings:
 def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
                settings: NNLSSettings = NNLSSettings(), callback=None, rng_seed: int = 0) -> ADMMResult:
     """The module's problem; returns the volume ``v`` (units of ``A``) and an iteration record per
-    iteration (``objective`` = ``0.5 ||A v - b||^2`` on the normalised data, ``primal_residual`` =
-    ``||A v - b|| / ||b||``, ``dual_residual`` = the relative change of ``w``)."""
+    iteration: ``objective`` = ``0.5 ||A y - b||^2`` on the normalised data and ``primal_residual`` =
+    ``||A y - b|| / ||b||`` at the point the gradient was taken (the extrapolated ``y``: no extra
+    product per iteration), ``dual_residual`` = the relative change of ``w``. ``column_norms`` are the
+    caller's ``||A e_j||`` (``reconstruct`` passes P's, which equal A's up to the time model)."""
     data = np.asarray(data, np.float32)
     if not np.all(np.isfinite(data)):
         raise ValueError("solve_nnls: data contains NaN or inf; mask those samples first")
@@ -100,7 +102,7 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
     result.operator_norm = float(np.sqrt(lipschitz))
     result.data_scale = scale
     step = np.float32(1.0 / lipschitz)
-    threshold = np.float32(settings.l1_weight * float(adjoint(b).max()) / lipschitz)
+    threshold = np.float32(settings.l1_weight * max(float(adjoint(b).max()), 0.0) / lipschitz)
     w = np.zeros(shape, np.float32)
     y = w.copy()
     momentum = 1.0

@@ -112,8 +112,10 @@ def data_support_fine(data: np.ndarray, time_ns: np.ndarray, patch_points: np.nd
                       grid: VoxelGrid, substeps: int, laser_origin, laser_spot, laser_normal, camera_position,
                       level: float, candidates: np.ndarray | None = None) -> np.ndarray:
     """:func:`data_support` on a grid with ``substeps`` depth steps per voxel edge, in two passes: the
-    cubic voxels first (tolerance widened by the voxel edge, so a cubic voxel survives when any of
-    its depth steps could), then the depth steps inside the surviving cubic voxels only."""
+    cubic voxels first, then the depth steps inside the surviving cubic voxels only. The cubic pass
+    widens the tolerance by the path between the cubic centre and its farthest depth step (about
+    ``edge - dz`` over both legs, plus a bin), so a cubic voxel survives when any of its depth steps
+    would."""
     time_step = float(time_ns[1] - time_ns[0]) if len(time_ns) > 1 else 1.0
     geometry = (laser_origin, laser_spot, laser_normal, camera_position)
     fine_candidates = None if candidates is None else np.asarray(candidates, bool)
@@ -124,8 +126,9 @@ def data_support_fine(data: np.ndarray, time_ns: np.ndarray, patch_points: np.nd
                           (grid.voxel_size[0], grid.voxel_size[1], substeps * dz), (nz // substeps, ny, nx))
         coarse_candidates = (None if fine_candidates is None
                              else fine_candidates.reshape(nz // substeps, substeps, ny, nx).any(axis=1))
+        widening = int(math.ceil((substeps - 1) * dz / (C_LIGHT_M_PER_NS * time_step) - 1e-9)) + 1
         coarse = data_support(data, time_ns, patch_points, patch_normals, cubic, *geometry, level,
-                              tolerance_bins(substeps * dz, time_step), candidates=coarse_candidates)
+                              tolerance_bins(dz, time_step) + widening, candidates=coarse_candidates)
         widened = np.repeat(coarse, substeps, axis=0)
         fine_candidates = widened if fine_candidates is None else widened & fine_candidates
     return data_support(data, time_ns, patch_points, patch_normals, grid, *geometry, level,

@@ -124,14 +124,14 @@ class Support:
     first_ns: float = float("nan")
     last_ns: float = float("nan")
 
-    def quiet_bins(self, time_ns: np.ndarray) -> np.ndarray:
-        """Bins of ``time_ns`` (ns) more than one bin before the first or after the last arrival:
-        no path reaches them, so they hold only noise and ambient light."""
+    def quiet_bins(self, time_ns: np.ndarray, margin_ns: float = 0.0) -> np.ndarray:
+        """Bins of ``time_ns`` (ns) more than one bin and ``margin_ns`` before the first or after the
+        last arrival: no path reaches them, so they hold only noise and ambient light."""
         time_ns = np.asarray(time_ns, float)
         if not np.isfinite(self.first_ns) or len(time_ns) < 2:
             return np.zeros(len(time_ns), bool)
         step = float(time_ns[1] - time_ns[0])
-        return (time_ns < self.first_ns - step) | (time_ns > self.last_ns + step)
+        return (time_ns < self.first_ns - step - margin_ns) | (time_ns > self.last_ns + step + margin_ns)
 
 
 def wall_legs(x: np.ndarray, x_sq: np.ndarray, w: np.ndarray, n_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from nlospipe.errors import NlosError, SettingsError, StoreError
-from nlospipe.grid import VoxelGrid
+from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig, rig_from_dict
 from nlospipe.rig.geometry import MAX_DEPTH_SUBSTEPS, auto_depth_substeps, laser_spot_normal, volume_grid
@@ -218,6 +218,11 @@ def transient_metric(noise_gain: np.ndarray, response: np.ndarray, delta: float)
     return (q[:, keep] / np.sqrt(mu[keep])).T
 
 
+def time_resolution_ns(rig: Rig, time_ns: np.ndarray) -> float:
+    """The data's time resolution (ns): the larger of the bin width and the rig's laser pulse FWHM."""
+    return max(float(np.median(np.diff(np.asarray(time_ns, float)))), rig.settings.laser.pulse_fwhm_ns)
+
+
 def choose_solver(name: str, depth_substeps: int) -> str:
     """The solver ``auto`` stands for: ``nnls`` when the grid samples depth finer than its voxel edge
     (``depth_substeps > 1``), else ``admm``. On the independent renders (fine depth) the plain
@@ -303,8 +308,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         bad = saturated.reshape(len(pixel_index), -1).any(axis=1)
         info["saturated_pixels"] = int(bad.sum())
         values[bad] = np.nan
-    resolution_ns = max(float(np.median(np.diff(time_ns))), rig.settings.laser.pulse_fwhm_ns)
-    substeps = settings.depth_substeps or auto_depth_substeps(edge, resolution_ns)
+    substeps = settings.depth_substeps or auto_depth_substeps(edge, time_resolution_ns(rig, time_ns))
     grid = volume_grid(rig, edge, substeps)
     info["depth_substeps"] = substeps
     info["time_step_ns"] = float(np.median(np.diff(time_ns)))
@@ -317,7 +321,12 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     data, counts = patches.average(np.where(finite[:, None], values, 0.0), finite)
     margin = 3.0 * rig.settings.laser.pulse_fwhm_ns / 2.3548 if settings.kernel == "gaussian" else 0.0
     # the geometry's support on the cubic voxels (the depth steps of one voxel share its weights to
-    # within a fraction of a voxel), repeated over the depth steps
+    # within a fraction of a voxel), repeated over the depth steps; the depth steps reach half a
+    # voxel nearer and further than the cubic centres, which lengthens or shortens both the laser
+    # and the wall leg by up to that: the time window gets a voxel edge of path more either side
+    if substeps > 1:
+        margin += edge / C_LIGHT_M_PER_NS
+    full_time_ns = np.asarray(time_ns)
     reach = model.support(rig, patches, volume_grid(rig, edge, 1), time_ns, settings.crop_time, settings.prune, margin)
     if substeps > 1 and reach.active is not None:
         reach = replace(reach, active=np.repeat(reach.active, substeps, axis=0))
@@ -333,13 +342,15 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         if correlation is not None:
             raise SettingsError("--data-support applies to transient input only (a capture's data are not "
                                 "time-resolved)")
-        fitted = data[:, reach.bins]
-        level = data_support.signal_level(fitted, reach.quiet_bins(time_ns))
+        # the signal level from the whole window (its quiet bins hold only noise), the vote over the
+        # patches that hold data (an all-masked patch is zero, which is no evidence)
+        seen = counts > 0
+        level = data_support.signal_level(data[seen], reach.quiet_bins(full_time_ns, margin))
         with progress.task("data support", total=1) as advance:
             allowed = data_support.data_support_fine(
-                fitted, time_ns, patches.points, patches.normals, grid, substeps, rig.settings.laser.origin,
-                rig.settings.laser.spot, laser_spot_normal(rig), rig.settings.camera.position, level,
-                candidates=voxels)
+                data[seen][:, reach.bins], time_ns, patches.points[seen], patches.normals[seen], grid, substeps,
+                rig.settings.laser.origin, rig.settings.laser.spot, laser_spot_normal(rig),
+                rig.settings.camera.position, level, candidates=voxels)
             advance(1)
         voxels = allowed
         info["data_support_voxels"] = int(allowed.sum())
@@ -406,9 +417,16 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     estimate was 266 against 275 measured on the whole 2.5 cm grid).
     """
     t0 = time.perf_counter()
-    rig = rig_of(open_store(input_path, ("transient", "capture")))
+    source = open_store(input_path, ("transient", "capture"))
+    rig = rig_of(source)
     fine = volume_grid(rig, settings.voxel_size_m)
-    factor = settings.coarse_factor or refine.auto_coarse_factor(fine.voxel_size[0])
+    # coarse-to-fine refines cubic voxels: with depth substeps (time-resolved data) auto leaves it off
+    time_ns = source.array("time_ns") if source.kind == "transient" else rig.settings.pmd.time_ns
+    substeps = settings.depth_substeps or auto_depth_substeps(fine.voxel_size[0], time_resolution_ns(rig, time_ns))
+    if substeps > 1 and settings.coarse_factor > 1:
+        raise SettingsError(f"--coarse-to-fine {settings.coarse_factor} refines cubic voxels; it cannot be combined "
+                            f"with {substeps} depth substeps (pass --depth-substeps 1, or --coarse-to-fine 1)")
+    factor = settings.coarse_factor or (1 if substeps > 1 else refine.auto_coarse_factor(fine.voxel_size[0]))
     if factor == 1:
         return None
     coarse_edge = factor * fine.voxel_size[0]

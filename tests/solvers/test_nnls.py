@@ -60,8 +60,14 @@ def test_history_reports_residual_and_change():
     result = solve_nnls(op, data, norms, NNLSSettings(max_iter=20, tol=0.0))
     assert len(result.history) == 20
     residuals = [h.primal_residual for h in result.history]
-    assert residuals[-1] < residuals[0]
+    assert residuals[0] == pytest.approx(1.0)  # the first gradient is taken at zero
+    assert residuals[-1] < 0.5 * residuals[1]
     assert result.converged_rounds == [False]
+
+
+def test_the_full_l1_weight_gives_an_empty_volume():
+    op, _, data, norms = _problem(6)
+    assert not solve_nnls(op, data, norms, NNLSSettings(l1_weight=1.0, max_iter=50)).volume.any()
 
 
 @pytest.mark.parametrize("bad", [dict(max_iter=0), dict(tol=-1.0), dict(l1_weight=2.0)])
