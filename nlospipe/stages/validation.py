@@ -59,28 +59,23 @@ def validation_files(folder: str | Path | None, scenes=SCENES) -> dict[str, tupl
     return files
 
 
-def oracle_scores(volume: np.ndarray, grid, truth_depth: np.ndarray, steps: int = 100) -> dict:
-    """Recall at 10 cm and false-positive rate at the absolute threshold (``steps`` levels between 0
-    and the largest column peak) that maximises their difference: the scoring of the peers in the
-    validation README."""
-    from nlospipe.stages.evaluate import GOOD_DEPTH_M
-    from nlospipe.stages.surface import surface_maps
+def oracle_scores(volume: np.ndarray, grid, truth: dict, steps: int = 100) -> dict:
+    """``recall_10cm`` and ``false_positive_rate`` (:func:`nlospipe.stages.evaluate.compare`) at the
+    absolute threshold, of ``steps`` levels between 0 and the largest column peak, that maximises
+    their difference: the scoring of the peers in the validation README. ``truth`` as
+    :func:`nlospipe.stages.evaluate.truth_for` returns it."""
+    from nlospipe.stages.evaluate import compare
 
-    maps = surface_maps(volume, grid, 0.0)
-    occupied = np.isfinite(truth_depth)
-    good_depth = occupied & (np.abs(maps.peak_depth_m - truth_depth) <= GOOD_DEPTH_M)
-    top = float(maps.confidence.max())
+    top = float(np.asarray(volume).max(axis=0).max())
     best = {"oracle_recall_10cm": 0.0, "oracle_false_positive_rate": 0.0, "oracle_threshold": top}
-    if top <= 0 or not occupied.any() or occupied.all():
+    if top <= 0:
         return best
     score = -np.inf
     for level in np.linspace(0.0, top, steps + 1)[1:]:
-        detected = maps.confidence >= level
-        recall = float((detected & good_depth).sum() / occupied.sum())
-        false_rate = float(detected[~occupied].mean())
-        if recall - false_rate > score:
-            score = recall - false_rate
-            best = {"oracle_recall_10cm": recall, "oracle_false_positive_rate": false_rate,
+        m = compare(volume, grid, truth["depth_m"], truth["albedo"], truth["coverage"], threshold=float(level))
+        if m["recall_10cm"] - m["false_positive_rate"] > score:
+            score = m["recall_10cm"] - m["false_positive_rate"]
+            best = {"oracle_recall_10cm": m["recall_10cm"], "oracle_false_positive_rate": m["false_positive_rate"],
                     "oracle_threshold": float(level)}
     return best
 
@@ -120,7 +115,7 @@ def _run_config(args) -> dict:
     truth = truth_for(store, problem.grid)
     detection = default_detection(bool(store.metadata.get("calibrated_units", True)))
     metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"], *detection)
-    metrics |= oracle_scores(volume, problem.grid, truth["depth_m"])
+    metrics |= oracle_scores(volume, problem.grid, truth)
     return {"config": config, "solver": method, "seconds_model": t_model, "seconds_solve": t_solve,
             "seconds_total": t_model + t_solve, "iterations": iterations,
             "relative_residual": relative_residual(problem, volume) if method != "fbp" else None,

@@ -17,7 +17,7 @@ from nlospipe.stages.interchange import import_tal
 from nlospipe.stages.reconstruct import ReconstructSettings, load_problem, reconstruct
 from nlospipe.stages.surface import surface_maps
 from nlospipe.stages.validation import DEFAULT_DIR, VOLUME, VOXEL_M
-from nlospipe.stores.store import open_store
+from nlospipe.stores.store import create_store, open_store
 
 pytestmark = pytest.mark.skipif(not (DEFAULT_DIR / "letters.hdf5").exists(),
                                 reason=f"validation set not found at {DEFAULT_DIR} (it lives in ../shared)")
@@ -53,27 +53,48 @@ def test_default_reconstruction_finds_the_objects(imported, tmp_path, scene):
 
 @pytest.mark.parametrize("scene", sorted(FLOORS))
 def test_beats_filtered_backprojection_on_the_same_data(imported, scene):
-    problem = load_problem(imported[scene], None, ReconstructSettings())
-    truth = truth_for(open_store(imported[scene]), problem.grid)
-    ours = solve_nnls(problem.data_op, problem.data, problem.column_norms).volume
-    fbp = filtered_backprojection(problem.data_op, problem.data)
-    score = {}
-    for name, volume in (("ours", ours), ("fbp", fbp)):
+    """FBP on the classic model (cubic voxels, no data support), as `bench validation` runs it."""
+    store = open_store(imported[scene])
+    scores = {}
+    for name, settings in (("ours", ReconstructSettings()),
+                           ("fbp", ReconstructSettings(depth_substeps=1, data_support="off"))):
+        problem = load_problem(imported[scene], None, settings)
+        if name == "ours":
+            volume = solve_nnls(problem.data_op, problem.data, problem.column_norms).volume
+        else:
+            volume = filtered_backprojection(problem.data_op, problem.data)
+        truth = truth_for(store, problem.grid)
         m = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"])
-        score[name] = m["recall_10cm"] - m["false_positive_rate"]
-    assert score["ours"] > score["fbp"] + 0.2
+        scores[name] = m["recall_10cm"] - m["false_positive_rate"]
+    assert scores["ours"] > scores["fbp"] + 0.2
 
 
-def test_the_depth_map_does_not_depend_on_the_data_units(imported):
-    problem = load_problem(imported["letters"], None, ReconstructSettings())
+def _scaled_copy(source, target, factor):
+    """The store at ``source`` with its transient multiplied by ``factor`` (everything else as is)."""
+    store = open_store(source)
+    with create_store(target, "transient", rig=store.rig, settings=store.settings, metadata=store.metadata) as out:
+        for name in store.array_names():
+            values = store.array(name)
+            out.put(name, values * np.float32(factor) if name == "transient" else values)
+    return target
+
+
+def test_the_depth_map_does_not_depend_on_the_data_units(imported, tmp_path):
+    """The whole default pipeline (signal level, data support, NNLS, detection) on scaled data."""
     settings = NNLSSettings(max_iter=40)
-    base = surface_maps(solve_nnls(problem.data_op, problem.data, problem.column_norms, settings).volume, problem.grid)
+
+    def maps(path):
+        problem = load_problem(path, None, ReconstructSettings())
+        volume = solve_nnls(problem.data_op, problem.data, problem.column_norms, settings).volume
+        return surface_maps(volume, problem.grid), problem.info["data_support_voxels"]
+
+    base, base_voxels = maps(imported["letters"])
     for factor in (1e-3, 1e3):
-        volume = solve_nnls(problem.data_op, problem.data * np.float32(factor), problem.column_norms, settings).volume
-        maps = surface_maps(volume, problem.grid)
-        assert np.array_equal(maps.detected, base.detected)
-        same = maps.detected
-        np.testing.assert_allclose(maps.peak_depth_m[same], base.peak_depth_m[same], atol=1e-4)
+        scaled, voxels = maps(_scaled_copy(imported["letters"], tmp_path / f"x{factor:g}.zarr", factor))
+        assert voxels == base_voxels
+        assert np.array_equal(scaled.detected, base.detected)
+        same = scaled.detected
+        np.testing.assert_allclose(scaled.peak_depth_m[same], base.peak_depth_m[same], atol=1e-4)
 
 
 def test_the_data_support_keeps_the_true_surfaces(imported):
