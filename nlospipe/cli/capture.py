@@ -103,7 +103,9 @@ def capture(
         result = run_capture(rig_loaded, settings, output, devices, resume=resume, overwrite=overwrite,
                              progress=progress, rendered=rendered)
     except CaptureInterrupted as exc:
-        console.print(f"[bold red]interrupted[/]: {exc.message}")
+        from rich.markup import escape
+
+        console.print(f"[bold red]interrupted[/]: {escape(exc.message)}")
         raise typer.Exit(130) from None
     if result.note:
         console.print(f"{kind} store {result.path}: {result.note}")
