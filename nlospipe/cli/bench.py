@@ -21,7 +21,7 @@ def bench(
                                 help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp (baseline), "
                                      "c2f (coarse-to-fine: solve at twice the voxel edge, then only near the coarse surface), "
                                      "precond (full with --precondition); default full,prefactored,fast,fbp "
-                                     "(validation: default,admm,fbp)"),
+                                     "(validation: default,admm,fbp; also wall1 = default with --pixel-bin 1)"),
     scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
     scaling: bool = typer.Option(False, "--scaling", help="also time P against pixels, voxels and time bins"),
 ):
@@ -81,9 +81,9 @@ def _validation(output: Path, configs: str | None, scenes: str | None, folder: P
 
     from nlospipe.cli.display import RichProgress
     from nlospipe.stages.bench import save_json
-    from nlospipe.stages.validation import CONFIGS, SCENES, run_validation
+    from nlospipe.stages.validation import DEFAULT_CONFIGS, SCENES, run_validation
 
-    chosen = tuple(c.strip() for c in (configs or ",".join(CONFIGS)).split(",") if c.strip())
+    chosen = tuple(c.strip() for c in (configs or ",".join(DEFAULT_CONFIGS)).split(",") if c.strip())
     scene_list = tuple(s.strip() for s in scenes.split(",")) if scenes else SCENES
     result = run_validation(output, chosen, scene_list, folder, RichProgress())
     json_path = output / "validation" / "bench.json"

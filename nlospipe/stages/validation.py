@@ -10,6 +10,8 @@ ground-truth depth and albedo map each (its README). For every scene this bench
 
    ``default``  ``reconstruct`` with every setting at its default (what a user gets);
    ``admm``     the same model solved with the paper's ADMM + IRL1 and priors (``--solver admm``);
+   ``wall1``    ``default`` with every wall point its own patch (``--pixel-bin 1``; the automatic bin
+                makes patches up to one voxel wide, 2 x 2 points here);
    ``fbp``      the baseline: filtered backprojection of the same data
                 (:func:`nlospipe.stages.bench.filtered_backprojection`) on the classic model: cubic
                 5 cm voxels, every voxel the geometry reaches (no depth substeps, no data support);
@@ -42,7 +44,8 @@ SCENES = ("boards", "tilted", "sphere", "letters")
 VOLUME = (-1.25, -0.75, 1.5, 0.25, 0.75, 3.5)
 """The paper rig's hidden-volume box (metres), the box the validation README scores on."""
 VOXEL_M = 0.05
-CONFIGS = ("default", "admm", "fbp")
+CONFIGS = ("default", "admm", "fbp", "wall1")
+DEFAULT_CONFIGS = ("default", "admm", "fbp")
 
 
 def validation_files(folder: str | Path | None, scenes=SCENES) -> dict[str, tuple[Path, Path]]:
@@ -96,6 +99,8 @@ def _run_config(args) -> dict:
         settings = replace(settings, solver="admm")
     if config == "fbp":
         settings = replace(settings, depth_substeps=1, data_support="off")
+    if config == "wall1":
+        settings = replace(settings, pixel_bin=1)
     t0 = time.perf_counter()
     problem = load_problem(transient, None, settings)
     t_model = time.perf_counter() - t0
@@ -132,7 +137,7 @@ class ValidationResult:
     import_s: dict = field(default_factory=dict)
 
 
-def run_validation(out_dir: str | Path, configs=CONFIGS, scenes=SCENES, folder: str | Path | None = None,
+def run_validation(out_dir: str | Path, configs=DEFAULT_CONFIGS, scenes=SCENES, folder: str | Path | None = None,
                    progress=QUIET) -> ValidationResult:
     """Import every scene (once) and run every configuration on it (module docstring)."""
     from nlospipe.stages.bench import machine_description
