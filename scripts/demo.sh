@@ -2,7 +2,8 @@
 # The whole pipeline on the simulated paper rig:
 #   simulate capture + calibration sweep -> calibrate -> prefactor -> reconstruct -> render -> evaluate
 # Usage: scripts/demo.sh NLOSPIPE RUN_DIR   (make demo passes .venv/bin/nlospipe and run/)
-# About 1.5 minutes on 2 cores once .venv exists (81 s measured on a fresh clone, session 3).
+# About 1.5 minutes on 2 cores once .venv exists (81 s measured on a fresh clone, session 3; the
+# independent render at the end adds a few seconds).
 set -euo pipefail
 NLOSPIPE=${1:-nlospipe}
 RUN=${2:-run}
@@ -22,3 +23,16 @@ mkdir -p "$RUN"
 "$NLOSPIPE" render "$RUN/volume-prefactored.zarr" -o "$RUN/figures-prefactored" --overwrite
 "$NLOSPIPE" evaluate "$RUN/volume-prefactored.zarr" --truth "$RUN/capture.zarr" --against "$RUN/volume.zarr"
 echo "figures in $RUN/figures and $RUN/figures-prefactored"
+# light transport we did not compute: an independent render (Mitsuba 3 + mitransient) of two block
+# letters, when the validation set lies beside the checkout (../shared/validation; docs/import.md)
+VALIDATION="$(cd "$(dirname "$0")/.." && pwd)/../shared/validation"
+if [ -f "$VALIDATION/letters.hdf5" ]; then
+  "$NLOSPIPE" import tal "$VALIDATION/letters.hdf5" -o "$RUN/render-letters.zarr" --volume=-1.25,-0.75,1.5,0.25,0.75,3.5 \
+    --voxel-size 0.05 --truth "$VALIDATION/letters.truth.npz" --overwrite
+  "$NLOSPIPE" reconstruct "$RUN/render-letters.zarr" -o "$RUN/volume-render-letters.zarr" --overwrite
+  "$NLOSPIPE" render "$RUN/volume-render-letters.zarr" -o "$RUN/figures-render-letters" --overwrite
+  "$NLOSPIPE" evaluate "$RUN/volume-render-letters.zarr" --truth "$RUN/render-letters.zarr"
+  echo "figures of the independent render in $RUN/figures-render-letters"
+else
+  echo "skipped the independent render: no validation set at $VALIDATION"
+fi
