@@ -43,7 +43,8 @@ def reconstruct(
     time_blur: float = typer.Option(None, "--time-blur", help="transient input: FWHM (ns) of the Gaussian time blur "
                                     "after P; implies --time-model blur under auto (default width: the laser pulse)"),
     whiten: float = typer.Option(3e-2, "--whiten", help="relative regularisation of the whitened C (capture input; 0: off)"),
-    tv_weight: float = typer.Option(None, "--tv", help="lambda of the TV prior, relative to ||A^T b||_inf"),
+    tv_weight: float = typer.Option(None, "--tv", help="lambda of the TV prior, relative to ||A^T b||_inf "
+                                    "(ADMM only; default 0.01)"),
     l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf "
                                     "(ADMM default 0.05; NNLS default 0, where it must be in [0, 1]: the weight on "
                                     "the column-normalised volume at which the empty volume is optimal is 1)"),
@@ -81,6 +82,8 @@ def reconstruct(
         raise SettingsError(f"--operator must be sparse or procedural, got {operator!r}")
     if voxel_size is not None and not (0.001 <= voxel_size <= 1.0):
         raise SettingsError("--voxel-size must be between 0.001 and 1 m")
+    if not (max_memory > 0):
+        raise SettingsError(f"--max-memory must be a positive number of GB, got {max_memory}")
     if pixel_bin < 0:
         raise SettingsError("--pixel-bin must be 0 (auto) or positive")
     solver = ADMMSettings()

@@ -86,7 +86,12 @@ def wall_patches(rig: Rig, pixel_index: np.ndarray, wall_points: np.ndarray, wal
     """Group the valid pixels (``pixel_index`` (N, 2) rows/cols, with their wall points) into patches."""
     if bin_px < 1:
         raise SettingsError("pixel bin must be at least 1")
-    width = rig.settings.camera.width_px
+    camera = rig.settings.camera
+    if bin_px > max(camera.width_px, camera.height_px) // 2:
+        raise SettingsError(f"--pixel-bin {bin_px} leaves at most one wall patch per image row or column of the "
+                            f"{camera.width_px} x {camera.height_px} px camera, which resolves nothing; use at most "
+                            f"{max(1, max(camera.width_px, camera.height_px) // 2)}")
+    width = camera.width_px
     block = (pixel_index[:, 0] // bin_px) * ((width + bin_px - 1) // bin_px) + pixel_index[:, 1] // bin_px
     blocks, label = np.unique(block, return_inverse=True)
     counts = np.bincount(label).astype(float)
