@@ -246,3 +246,19 @@ def test_weighted_prefactored_problem_is_the_whitened_joint_one(stores, rel_lamb
         np.testing.assert_allclose(np.linalg.norm(b) ** 2, delta * np.linalg.norm(a) ** 2, rtol=1e-4)
         np.testing.assert_allclose(np.vdot(b, pre.data), delta * np.vdot(a, joint.data), rtol=1e-3)
     np.testing.assert_allclose(np.linalg.norm(pre.data) ** 2, delta * np.linalg.norm(joint.data) ** 2, rtol=1e-3)
+
+
+def test_render_refuses_a_negative_threshold_and_warns_when_nothing_is_detected(stores, tmp_path):
+    folder, paths = stores
+    volume = folder / "volume-detect.zarr"
+    assert run("reconstruct", paths["transient"], "-o", volume, *FAST)[0] == 0
+    code, out = run("render", volume, "-o", tmp_path / "a", "--threshold", "-1")
+    assert code == 1 and "--threshold" in out
+    code, out = run("render", volume, "-o", tmp_path / "b", "--threshold", "1e9")
+    assert code == 0 and "0 columns detected" in out and "no column is detected" in out
+    store = open_store(volume)
+    convergence = store.metadata["convergence"]
+    assert convergence["solver"] == "admm" and convergence["iterations"] == len(store.array("objective"))
+    assert 0 < convergence["relative_residual"] < 1
+    code, out = run("info", volume, "--quick")
+    assert code == 0 and "convergence: admm" in out
