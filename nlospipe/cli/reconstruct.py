@@ -52,7 +52,7 @@ def reconstruct(
     nonnegative: bool = typer.Option(True, "--nonnegative/--signed", help="constrain v >= 0"),
     rounds: int = typer.Option(3, "--irl1-rounds", help="IRL1 re-weighting rounds (paper: 3)"),
     max_iter: int = typer.Option(None, "--max-iter", help="iterations at most: ADMM per IRL1 round (default 30), "
-                                 "NNLS in all (default 100)"),
+                                 "NNLS in all (default 60)"),
     precondition: bool = typer.Option(False, "--precondition/--no-precondition", help="solve for the column-normalised "
                                       "volume w = ||P e_j|| v / max ||P e_j|| (Jacobi preconditioning; see docs/reconstruct.md)"),
     variant: str = typer.Option("exact", "--variant", help="exact (standard ADMM v-step, default) or linearized (paper Alg. 1)"),

@@ -47,7 +47,7 @@ class NNLSSettings:
     """``max_iter`` iterations at most, ``tol`` relative change at which to stop, ``l1_weight`` theta
     relative to the weight at which the empty volume is optimal (0: plain NNLS)."""
 
-    max_iter: int = field_spec(100, lo=1, hi=100000, doc="iterations at most")
+    max_iter: int = field_spec(60, lo=1, hi=100000, doc="iterations at most (60: measured, docs/reconstruct.md)")
     tol: float = field_spec(1e-3, lo=0.0, hi=1.0, doc="relative change of w at which to stop")
     l1_weight: float = field_spec(0.0, lo=0.0, hi=1.0, doc="L1 weight on the column-normalised volume, relative")
 

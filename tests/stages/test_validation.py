@@ -22,8 +22,8 @@ from nlospipe.stores.store import create_store, open_store
 pytestmark = pytest.mark.skipif(not (DEFAULT_DIR / "letters.hdf5").exists(),
                                 reason=f"validation set not found at {DEFAULT_DIR} (it lives in ../shared)")
 
-# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.89 / 0.12 and 0.84 / 0.10
-FLOORS = {"letters": (0.85, 0.15), "boards": (0.80, 0.13)}
+# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.94 / 0.12 and 0.87 / 0.10
+FLOORS = {"letters": (0.90, 0.15), "boards": (0.83, 0.13)}
 
 
 @pytest.fixture(scope="module")
