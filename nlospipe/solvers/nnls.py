@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlospipe.solvers.admm import ADMMResult, IterationRecord
-from nlospipe.solvers.linop import Linop
+from nlospipe.solvers.linop import Compose, Linop, Multiply
 from nlospipe.solvers.power import operator_norm_squared
 from nlospipe.strict import field_spec
 
@@ -82,23 +82,10 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
     b = data / np.float32(scale)
     b_norm = float(np.linalg.norm(b))
 
-    def forward(w):
-        return data_op.forward(w * to_v)
+    normalised = Compose([data_op, Multiply(shape, to_v)])  # w -> A (to_v * w)
+    forward, adjoint = normalised.forward, normalised.adjoint
 
-    def adjoint(r):
-        return data_op.adjoint(r) * to_v
-
-    class _Normalised(Linop):
-        def __init__(self):
-            super().__init__(data_op.oshape, shape, np.float32)
-
-        def _forward(self, w):
-            return forward(w)
-
-        def _adjoint(self, r):
-            return adjoint(r)
-
-    lipschitz = 1.02 * operator_norm_squared(_Normalised(), iterations=30, tol=1e-4, rng=rng_seed)
+    lipschitz = 1.02 * operator_norm_squared(normalised, iterations=30, tol=1e-4, rng=rng_seed)
     result.operator_norm = float(np.sqrt(lipschitz))
     result.data_scale = scale
     step = np.float32(1.0 / lipschitz)

@@ -223,6 +223,12 @@ def time_resolution_ns(rig: Rig, time_ns: np.ndarray) -> float:
     return max(float(np.median(np.diff(np.asarray(time_ns, float)))), rig.settings.laser.pulse_fwhm_ns)
 
 
+def resolve_depth_substeps(settings: ReconstructSettings, rig: Rig, edge_m: float, time_ns: np.ndarray) -> int:
+    """``settings.depth_substeps``, or for 0 (auto) :func:`nlospipe.rig.geometry.auto_depth_substeps` at
+    the data's :func:`time_resolution_ns`."""
+    return settings.depth_substeps or auto_depth_substeps(edge_m, time_resolution_ns(rig, time_ns))
+
+
 def choose_solver(name: str, depth_substeps: int) -> str:
     """The solver ``auto`` stands for: ``nnls`` when the grid samples depth finer than its voxel edge
     (``depth_substeps > 1``), else ``admm``. On the independent renders (fine depth) the plain
@@ -308,7 +314,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         bad = saturated.reshape(len(pixel_index), -1).any(axis=1)
         info["saturated_pixels"] = int(bad.sum())
         values[bad] = np.nan
-    substeps = settings.depth_substeps or auto_depth_substeps(edge, time_resolution_ns(rig, time_ns))
+    substeps = resolve_depth_substeps(settings, rig, edge, time_ns)
     grid = volume_grid(rig, edge, substeps)
     info["depth_substeps"] = substeps
     info["time_step_ns"] = float(np.median(np.diff(time_ns)))
@@ -422,7 +428,7 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     fine = volume_grid(rig, settings.voxel_size_m)
     # coarse-to-fine refines cubic voxels: with depth substeps (time-resolved data) auto leaves it off
     time_ns = source.array("time_ns") if source.kind == "transient" else rig.settings.pmd.time_ns
-    substeps = settings.depth_substeps or auto_depth_substeps(fine.voxel_size[0], time_resolution_ns(rig, time_ns))
+    substeps = resolve_depth_substeps(settings, rig, fine.voxel_size[0], time_ns)
     if substeps > 1 and settings.coarse_factor > 1:
         raise SettingsError(f"--coarse-to-fine {settings.coarse_factor} refines cubic voxels; it cannot be combined "
                             f"with {substeps} depth substeps (pass --depth-substeps 1, or --coarse-to-fine 1)")
