@@ -21,7 +21,7 @@ def bench(
                                 help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp (baseline), "
                                      "c2f (coarse-to-fine: solve at twice the voxel edge, then only near the coarse surface), "
                                      "precond (full with --precondition); default full,prefactored,fast,fbp "
-                                     "(validation: default,admm,fbp; also wall1 = default with --pixel-bin 1)"),
+                                     "(validation: default,admm,fbp; also wall1 = default with --pixel-bin 1, pmd = the render measured by the paper rig's PMD sensor and reconstructed from C P)"),
     scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
     scaling: bool = typer.Option(False, "--scaling", help="also time P against pixels, voxels and time bins"),
 ):

@@ -36,11 +36,21 @@ def user_errors(command):
 
 
 def load_rig_option(path: Path):
-    from nlospipe.rig.config import load_rig
+    """A rig file (TOML), or a store folder whose recorded rig is meant (e.g. a capture made with
+    ``simulate capture --from-transient``, whose rig exists only in the store)."""
+    from nlospipe.rig.config import load_rig, rig_from_dict
 
+    if Path(path).is_dir():
+        from nlospipe.errors import NlosError
+        from nlospipe.stores.store import open_store
+
+        store = open_store(path)
+        if not store.rig:
+            raise NlosError(f"store {str(path)!r} records no rig to use as --rig")
+        return rig_from_dict(store.rig)
     return load_rig(path)
 
 
-RIG_HELP = "rig description (TOML), e.g. calib/rigs/paper.toml"
+RIG_HELP = "rig description (TOML), e.g. calib/rigs/paper.toml, or a store whose recorded rig to use"
 OUTPUT_HELP = "output store folder (zarr); refused if it exists, unless --overwrite"
 OVERWRITE_HELP = "replace an existing output store (only after the new one is complete)"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -36,19 +37,41 @@ def _scene_settings(scene, frames, seed, ambient, samples_per_voxel):
 @user_errors
 def capture(
     rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
-    scene: str = typer.Option("letters", "--scene", help=SCENE_HELP),
+    scene: Optional[str] = typer.Option(None, "--scene", help=SCENE_HELP + " [default: letters]"),
     frames: int = typer.Option(10, "--frames", help=FRAMES_HELP),
     seed: int = typer.Option(0, "--seed", help=SEED_HELP),
     ambient: bool = typer.Option(True, "--ambient/--no-ambient", help=AMBIENT_HELP),
-    samples_per_voxel: int = typer.Option(4, "--samples-per-voxel", help=SAMPLES_HELP),
+    samples_per_voxel: Optional[int] = typer.Option(None, "--samples-per-voxel", help=SAMPLES_HELP + " [default: 4]"),
+    from_transient: Optional[Path] = typer.Option(
+        None, "--from-transient",
+        help="instead of a scene, measure the light of this transient store (an imported render, for example) "
+             "with the --rig's PMD sensor, modulation, laser source, ambient light and noise (h = C i); the "
+             "geometry is the transient's, so calibrate with --rig OUTPUT (docs/import.md)"),
+    signal_electrons: Optional[float] = typer.Option(
+        None, "--signal-electrons",
+        help="with --from-transient: mean signal electrons per wall sample per frame (sets the brightness; "
+             "default: the transient's own units when they are electrons, else 800, about the paper rig's "
+             "letters scene)"),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Simulate a noisy PMD capture (DN per pixel, frequency and phase) with ground truth."""
     from nlospipe.cli.display import RichProgress, console
-    from nlospipe.stages.simulate import write_capture
+    from nlospipe.errors import SettingsError
+    from nlospipe.stages.simulate import write_capture, write_capture_from_transient
 
-    settings = _scene_settings(scene, frames, seed, ambient, samples_per_voxel)
+    if from_transient is not None:
+        if scene is not None or samples_per_voxel is not None:
+            raise SettingsError("--from-transient measures a transient store: do not pass --scene or "
+                                "--samples-per-voxel with it")
+        path = write_capture_from_transient(load_rig_option(rig), from_transient, frames, seed, output, ambient,
+                                            signal_electrons, overwrite, RichProgress())
+        console.print(f"wrote capture store {path} (light of {from_transient}); calibrate it with --rig {path}")
+        return
+    if signal_electrons is not None:
+        raise SettingsError("--signal-electrons applies with --from-transient only")
+    settings = _scene_settings(scene or "letters", frames, seed, ambient,
+                               4 if samples_per_voxel is None else samples_per_voxel)
     path = write_capture(load_rig_option(rig), settings, output, overwrite, RichProgress())
     console.print(f"wrote capture store {path}")
 

@@ -34,7 +34,7 @@ from nlospipe.errors import NlosError, SettingsError, StoreError
 from nlospipe.grid import VoxelGrid
 from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig
-from nlospipe.rig.geometry import laser_spot_normal, wall_map
+from nlospipe.rig.geometry import WallMap, laser_spot_normal, valid_pixel_mask, wall_map
 from nlospipe.simulator.radiometry import signal_constant, vignetting
 from nlospipe.transport.operator import (ProceduralTransport, SparseTransport, TimeBins, TransportGeometry,
                                          build_sparse, estimate_sparse_bytes)
@@ -70,15 +70,33 @@ class WallPatches:
         return means.reshape((self.count,) + data.shape[1:]), counts
 
 
-def pixel_footprint_m(rig: Rig) -> float:
-    """Median distance between horizontally neighbouring pixels' wall points, metres."""
-    points = wall_map(rig).points
-    return float(np.median(np.linalg.norm(np.diff(points, axis=1), axis=-1)))
+def capture_wall_map(rig: Rig, capture) -> WallMap:
+    """The wall map a capture store was measured through: its own ``wall_points`` / ``wall_normals``
+    (height, width, 3) where it holds them (a capture of a transient store, ``simulate capture
+    --from-transient``; NaN where no pixel), else the rig's :func:`~nlospipe.rig.geometry.wall_map`."""
+    if capture is None or not capture.has("wall_points"):
+        return wall_map(rig)
+    cam = rig.settings.camera
+    points = capture.array("wall_points").astype(np.float64)
+    normals = capture.array("wall_normals").astype(np.float64) if capture.has("wall_normals") else None
+    expected = (cam.height_px, cam.width_px, 3)
+    if points.shape != expected or normals is None or normals.shape != expected:
+        raise NlosError(f"{str(capture.path)!r}: its wall_points / wall_normals must both have shape {expected}")
+    valid = valid_pixel_mask(rig) & np.isfinite(points).all(axis=-1) & np.isfinite(normals).all(axis=-1)
+    return WallMap(points, normals, valid)
 
 
-def auto_bin(rig: Rig, voxel_size_m: float) -> int:
+def pixel_footprint_m(rig: Rig, wall: WallMap | None = None) -> float:
+    """Median distance between horizontally neighbouring pixels' wall points (of ``wall``, default the
+    rig's wall map), metres."""
+    points = (wall or wall_map(rig)).points
+    steps = np.linalg.norm(np.diff(points, axis=1), axis=-1)
+    return float(np.median(steps[np.isfinite(steps)]))
+
+
+def auto_bin(rig: Rig, voxel_size_m: float, wall: WallMap | None = None) -> int:
     """Largest patch side (pixels) whose wall patch is at most one voxel wide (at least 1)."""
-    return max(1, int(np.floor(voxel_size_m / pixel_footprint_m(rig))))
+    return max(1, int(np.floor(voxel_size_m / pixel_footprint_m(rig, wall))))
 
 
 def wall_patches(rig: Rig, pixel_index: np.ndarray, wall_points: np.ndarray, wall_normals: np.ndarray,
@@ -109,9 +127,10 @@ def pixel_gain(rig: Rig, pixel_index: np.ndarray) -> np.ndarray:
     return vignetting(rig)[pixel_index[:, 0], pixel_index[:, 1]]
 
 
-def valid_pixels(rig: Rig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Row/column (N, 2), wall points (N, 3) and normals (N, 3) of the rig's valid pixels."""
-    wall = wall_map(rig)
+def valid_pixels(rig: Rig, wall: WallMap | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row/column (N, 2), wall points (N, 3) and normals (N, 3) of the valid pixels of ``wall``
+    (default: the rig's wall map)."""
+    wall = wall or wall_map(rig)
     rows, cols = np.nonzero(wall.valid)
     return np.stack([rows, cols], axis=1), wall.valid_points(), wall.valid_normals()
 

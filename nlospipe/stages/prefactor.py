@@ -10,7 +10,8 @@ The per-pixel ``cos^4`` fall-off stays in the transient (reconstruct divides it 
 Noise: the capture's ``variance`` (one frame's variance of ``A - B``) over ``metadata.frames``
 gives each measurement's noise variance; it sets the data weights of heide2013 and the reported
 chi-square. Geometry: ``wall_points``/``wall_normals`` come from the calibration store when it
-holds a calibrated wall map (``geometry="auto"`` or ``"calibration"``), else from the rig.
+holds a calibrated wall map (``geometry="auto"`` or ``"calibration"``), else from the capture's own
+measured map (a capture of a transient store), else from the rig.
 
 The output has the layout of ``simulate transient`` (``transient`` (N, T) float32 electrons per
 frame per bin, ``time_ns``, ``wall_points``, ``wall_normals``, ``pixel_index``), the capture's
@@ -28,9 +29,9 @@ import numpy as np
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.progress import QUIET
 from nlospipe.rig.config import rig_from_dict
-from nlospipe.rig.geometry import wall_map
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings
 from nlospipe.stages.calibrate import check_same_rig
+from nlospipe.stages.model import capture_wall_map
 from nlospipe.stores.schema import OPTIONAL_ARRAYS, TRUTH_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store, open_store
 
@@ -134,8 +135,11 @@ def load_inputs(capture, calibration, geometry: str = "auto") -> PrefactorInput:
     elif geometry == "calibration":
         raise NlosError(f"the calibration {str(calibration.path)!r} holds no wall geometry (calibrate with --geometry)")
     if points is None:
-        wall = wall_map(rig)
+        wall = capture_wall_map(rig, capture)
+        source = "capture" if capture.has("wall_points") else "rig"
         points, normals = wall.points[rows, cols], wall.normals[rows, cols]
+        if not (np.isfinite(points).all() and np.isfinite(normals).all()):
+            raise NlosError(f"the capture's wall map has no wall point for some valid pixel of {str(capture.path)!r}")
     return PrefactorInput(correlation, time_ns, freqs, len(phases), pixel_index, h, noise_std, masked, reasons,
                           points, normals, source)
 

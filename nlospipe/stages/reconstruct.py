@@ -278,7 +278,8 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     rig = rig_of(source)
     edge = settings.voxel_size_m or rig.settings.volume.voxel_size_m
     inputs = [source]
-    pixel_bin = settings.pixel_bin or model.auto_bin(rig, edge)
+    wall = model.capture_wall_map(rig, source) if source.kind == "capture" else None
+    pixel_bin = settings.pixel_bin or model.auto_bin(rig, edge, wall)
     info = {"input_kind": source.kind, "pixel_bin": pixel_bin}
     if source.kind == "transient":
         if calibration_path is not None:
@@ -303,7 +304,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
                             f"(or different values)")
         correlation = calibration.array("correlation").astype(np.float64)
         time_ns = calibration.array("time_ns")
-        pixel_index, points, normals = model.valid_pixels(rig)
+        pixel_index, points, normals = model.valid_pixels(rig, wall)
         valid = source.array("valid")
         if not np.array_equal(valid[pixel_index[:, 0], pixel_index[:, 1]], np.ones(len(pixel_index), bool)):
             keep = valid[pixel_index[:, 0], pixel_index[:, 1]]
@@ -436,7 +437,8 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     if factor == 1:
         return None
     coarse_edge = factor * fine.voxel_size[0]
-    pixel_bin = settings.pixel_bin or model.auto_bin(rig, fine.voxel_size[0])
+    wall = model.capture_wall_map(rig, source) if source.kind == "capture" else None
+    pixel_bin = settings.pixel_bin or model.auto_bin(rig, fine.voxel_size[0], wall)
     problem = load_problem(input_path, calibration_path,
                            replace(settings, voxel_size_m=coarse_edge, pixel_bin=pixel_bin, coarse_factor=1,
                                    depth_substeps=1), progress)

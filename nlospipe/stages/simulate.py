@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nlospipe.errors import NlosError, SettingsError
 from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import volume_grid
@@ -14,7 +15,7 @@ from nlospipe.simulator import rig_sim
 from nlospipe.simulator.noise import EXACT_FRAMES, TapModel
 from nlospipe.simulator.radiometry import ambient_electrons, signal_constant
 from nlospipe.stores.schema import OPTIONAL_ARRAYS
-from nlospipe.stores.store import check_output_path, create_store
+from nlospipe.stores.store import check_output_path, create_store, open_store
 
 
 @dataclass(frozen=True)
@@ -79,6 +80,76 @@ def write_capture(rig: Rig, settings: SceneSettings, output: str | Path, overwri
         out.put("frequencies_mhz", rig.settings.pmd.frequencies_mhz)
         out.put("phases_deg", rig.settings.pmd.phases_deg)
         _put_truth(out, rendered)
+    return output
+
+
+def write_capture_from_transient(sensor_rig: Rig, transient_path: str | Path, frames: int, seed: int,
+                                 output: str | Path, ambient: bool = True, signal_electrons: float | None = None,
+                                 overwrite: bool = False, progress=QUIET) -> Path:
+    """PMD measurements ``h = C i`` of a transient store's light (an imported render, for example)
+    through ``sensor_rig``'s sensor and noise model, as a ``capture`` store
+    (:mod:`nlospipe.simulator.from_transient`).
+
+    The capture's rig is the transient's geometry with the sensor rig's PMD, sensor, laser source
+    and ambient sections (:func:`~nlospipe.simulator.from_transient.merged_rig`); calibrate and
+    reconstruct it with that rig (``--rig CAPTURE.zarr``). It holds the transient's wall samples as
+    its measured wall map (``wall_points``, ``wall_normals``) and the transient's ``truth/`` maps.
+    """
+    from nlospipe.simulator import from_transient
+
+    if frames < 1:
+        raise SettingsError("--frames must be at least 1")
+    output = check_output_path(output, overwrite)
+    source = open_store(transient_path, "transient")
+    if not source.rig:
+        raise NlosError(f"transient store {str(source.path)!r} records no rig, so its geometry is unknown")
+    rig = from_transient.merged_rig(source.rig, sensor_rig)
+    calibrated = bool(source.metadata.get("calibrated_units", True))
+    data = from_transient.TransientInput(source.array("transient"), source.array("time_ns"),
+                                         source.array("pixel_index"), source.array("wall_points"),
+                                         source.array("wall_normals"))
+    if source.has("masked") and source.array("masked").any():
+        raise NlosError(f"{str(source.path)!r} has masked samples (prefactor could not recover them); their "
+                        f"transients are not light and cannot be measured again")
+    scale = from_transient.signal_scale(data.transient, calibrated, signal_electrons)
+    truth = {name: source.array(f"truth/{name}") for name in ("depth_m", "albedo", "coverage", "occupancy")
+             if source.has(f"truth/{name}")}
+    rendered = from_transient.render_from_transient(rig, data, scale, ambient, truth)
+    n_freq = len(rig.settings.pmd.frequencies_mhz)
+    with progress.task(f"reading out {frames} frames", total=n_freq) as advance:
+        capture = rig_sim.add_noise(rig, rendered, frames, seed, progress=advance)
+    metadata = _rig_metadata(rig) | {
+        "source": "transient store seen through a rig's PMD sensor (simulate capture --from-transient)",
+        "from_transient": str(Path(source.path).resolve()),
+        "sensor_rig": sensor_rig.settings.name,
+        "noise_model": "per-frame" if frames <= EXACT_FRAMES else "aggregated",
+        "frames": frames,
+        "integration_time_ms": rig.settings.sensor.integration_time_ms,
+        "signal_scale_e_per_unit": scale,
+        "calibrated_units": calibrated and signal_electrons is None,
+        "mean_signal_electrons": float(rendered.signal_e.mean()),
+        "mean_ambient_electrons": float(rendered.ambient_e.mean()),
+    }
+    settings = {"from_transient": str(source.path), "frames": frames, "seed": seed, "ambient": ambient,
+                "signal_electrons": signal_electrons}
+    cam = rig.settings.camera
+    wall_points = np.full((cam.height_px, cam.width_px, 3), np.nan)
+    wall_normals = np.full((cam.height_px, cam.width_px, 3), np.nan)
+    rows, cols = rendered.pixel_index[:, 0], rendered.pixel_index[:, 1]
+    wall_points[rows, cols], wall_normals[rows, cols] = rendered.wall_points, rendered.wall_normals
+    with create_store(output, "capture", rig=rig.to_dict(), settings=settings, inputs=[source], metadata=metadata,
+                      overwrite=overwrite, extra_specs=OPTIONAL_ARRAYS["capture"]) as out:
+        out.put("measurements", capture.measurements)
+        out.put("variance", capture.variance)
+        out.put("saturated", capture.saturated)
+        out.put("valid", capture.valid)
+        out.put("frequencies_mhz", rig.settings.pmd.frequencies_mhz)
+        out.put("phases_deg", rig.settings.pmd.phases_deg)
+        out.put("wall_points", wall_points)
+        out.put("wall_normals", wall_normals)
+        for name, values in truth.items():
+            out.put(f"truth/{name}", values)
+        out.put("truth/transient", rendered.transient)
     return output
 
 

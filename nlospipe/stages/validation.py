@@ -15,6 +15,10 @@ ground-truth depth and albedo map each (its README). For every scene this bench
    ``fbp``      the baseline: filtered backprojection of the same data
                 (:func:`nlospipe.stages.bench.filtered_backprojection`) on the classic model: cubic
                 5 cm voxels, every voxel the geometry reaches (no depth substeps, no data support);
+   ``pmd``      the joint path on this light transport: the render measured by the paper rig's PMD
+                sensor (``simulate capture --from-transient``, :data:`PMD_FRAMES` frames), a simulated
+                calibration sweep of that rig calibrated into ``C`` (once per scene, kept), then
+                ``reconstruct CAPTURE --calibration C`` with every setting at its default (``C P``);
 
 3. scores each volume as a user sees it: with the default detection
    (:func:`nlospipe.stages.evaluate.compare`: ``recall_10cm`` over all occupied 5 cm columns,
@@ -44,8 +48,12 @@ SCENES = ("boards", "tilted", "sphere", "letters")
 VOLUME = (-1.25, -0.75, 1.5, 0.25, 0.75, 3.5)
 """The paper rig's hidden-volume box (metres), the box the validation README scores on."""
 VOXEL_M = 0.05
-CONFIGS = ("default", "admm", "fbp", "wall1")
+CONFIGS = ("default", "admm", "fbp", "wall1", "pmd")
 DEFAULT_CONFIGS = ("default", "admm", "fbp")
+PMD_RIG = ROOT / "calib" / "rigs" / "paper.toml"
+"""The sensor rig of the ``pmd`` configuration."""
+PMD_FRAMES = 10
+"""Frames of the ``pmd`` capture (the paper's 4-minute capture); the calibration sweep has 500."""
 
 
 def validation_files(folder: str | Path | None, scenes=SCENES) -> dict[str, tuple[Path, Path]]:
@@ -83,9 +91,30 @@ def oracle_scores(volume: np.ndarray, grid, truth: dict, steps: int = 100) -> di
     return best
 
 
+def prepare_pmd(transient: Path, folder: Path) -> tuple[Path, Path]:
+    """The ``pmd`` configuration's capture and calibration of one imported scene, written once into
+    ``folder`` (``pmd-capture-SCENE.zarr``, ``pmd-calibration-SCENE.zarr``) and reused after."""
+    from nlospipe.rig.config import load_rig, rig_from_dict
+    from nlospipe.stages.calibrate import calibrate
+    from nlospipe.stages.simulate import write_calibration_capture, write_capture_from_transient
+    from nlospipe.stores.store import open_store
+
+    name = transient.stem.removeprefix("transient-")
+    capture = folder / f"pmd-capture-{name}.zarr"
+    calibration = folder / f"pmd-calibration-{name}.zarr"
+    if not capture.exists():
+        write_capture_from_transient(load_rig(PMD_RIG), transient, PMD_FRAMES, 0, capture)
+    if not calibration.exists():
+        rig = rig_from_dict(open_store(capture, "capture").rig)
+        sweep = folder / f"pmd-sweep-{name}.zarr"
+        write_calibration_capture(rig, 500, 0, sweep, overwrite=True)
+        calibrate(sweep, calibration, rig)
+    return capture, calibration
+
+
 def _run_config(args) -> dict:
     """Child process: one configuration on one imported scene."""
-    config, transient = args
+    config, transient, calibration = args
     from nlospipe.solvers.admm import ADMMSettings, solve_irl1
     from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
     from nlospipe.stages.bench import filtered_backprojection
@@ -102,7 +131,7 @@ def _run_config(args) -> dict:
     if config == "wall1":
         settings = replace(settings, pixel_bin=1)
     t0 = time.perf_counter()
-    problem = load_problem(transient, None, settings)
+    problem = load_problem(transient, calibration, settings)
     t_model = time.perf_counter() - t0
     t1 = time.perf_counter()
     method = "fbp" if config == "fbp" else choose_solver(settings.solver, problem.info["depth_substeps"])
@@ -158,9 +187,11 @@ def run_validation(out_dir: str | Path, configs=DEFAULT_CONFIGS, scenes=SCENES, 
             if not transient.exists():
                 import_tal(capture, transient, VOLUME, VOXEL_M, truth)
             result.import_s[scene] = time.perf_counter() - t
+            pmd = prepare_pmd(transient, out) if "pmd" in configs else None
             for config in configs:
+                source, calibration = (str(pmd[0]), str(pmd[1])) if config == "pmd" else (str(transient), None)
                 with context.Pool(1) as pool:
-                    row = pool.apply(_run_config, ((config, str(transient)),))
+                    row = pool.apply(_run_config, ((config, source, calibration),))
                 row["scene"] = scene
                 result.rows.append(row)
                 m = row["metrics"]

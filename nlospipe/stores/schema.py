@@ -90,6 +90,12 @@ TRUTH_ARRAYS: dict[str, ArraySpec] = {
 """Ground truth written by ``simulate capture`` (optional group of a capture store)."""
 
 OPTIONAL_ARRAYS: dict[str, dict[str, ArraySpec]] = {
+    "capture": {
+        "wall_points": ArraySpec(("y", "x", "xyz"), "float64", "m",
+                                 "measured wall point seen by each pixel (simulate capture --from-transient: the "
+                                 "transient's wall samples); NaN: no sample. Overrides the rig's pinhole wall map"),
+        "wall_normals": ArraySpec(("y", "x", "xyz"), "float64", "", "unit wall normal at each pixel; NaN: no sample"),
+    },
     "calibration_capture": {
         "ambient_intensity": ArraySpec(("frequency", "phase"), "float32", "DN",
                                        "laser-off tap sum A + B averaged over the patch (ambient level)"),
