@@ -47,9 +47,12 @@ def capture(
                                                   help="sim: inject a fault KIND[@AT][xCOUNT], e.g. usb-disconnect@40, "
                                                        "serial-timeout@10x5, short-frame@7, corrupt-header@7, "
                                                        "usb-absent, serial-absent (see docs/devices.md)"),
-    resume: bool = typer.Option(False, "--resume", help="continue the partial store at -o (same options); "
-                                                        "starts a new capture if there is none"),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP + " (for a capture: at its start)"),
+    resume: bool = typer.Option(False, "--resume", help="continue the partial store at -o, or an interrupted "
+                                                        "--overwrite of it (same options); starts a new capture if "
+                                                        "there is none"),
+    overwrite: bool = typer.Option(False, "--overwrite",
+                                   help="replace an existing store at -o: the new capture is written beside it "
+                                        "(-o with '.new' appended) and replaces it only when complete"),
 ):
     """Sweep frequencies x phases (x shutters) on the devices and write each finished frequency at once.
 

@@ -44,7 +44,7 @@ from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import volume_grid, wall_map
 from nlospipe.stores.inplace import Planned, create_in_place, reopen_in_place
 from nlospipe.stores.schema import ArraySpec
-from nlospipe.stores.store import jsonable, now_utc, open_store
+from nlospipe.stores.store import jsonable, now_utc, open_store, swap_into_place
 
 SERIAL_OVERHEAD_S = 0.01
 """Estimated time per burst for the serial commands and the USB control requests (hardware estimate)."""
@@ -637,24 +637,51 @@ class _Loop:
         writer.write("acquisition/delay_realised_ns", (slice(None), fi), realised)
 
 
+STAGING_SUFFIX = ".new"
+"""``capture --overwrite`` of an existing store writes the new one at ``<out>.new`` and swaps it in at the end."""
+
+
+def staging_path(output: str | Path) -> Path:
+    """Where a capture that replaces the store at ``output`` is written until it is complete."""
+    output = Path(output)
+    return output.with_name(output.name + STAGING_SUFFIX)
+
+
+def write_target(output: str | Path, *, resume: bool = False, overwrite: bool = False) -> Path:
+    """The folder this run writes: ``output``, or :func:`staging_path` beside it when ``overwrite``
+    replaces an existing store (which stays whole until the new capture is complete) or when
+    ``resume`` continues such an interrupted replacement."""
+    output = Path(output)
+    staging = staging_path(output)
+    if resume and output_state(staging) == "partial":
+        return staging
+    if overwrite and output_state(output) != "absent":
+        return staging
+    return output
+
+
 def preflight(rig: Rig, settings: CaptureSettings, output: str | Path, *, resume: bool = False,
               overwrite: bool = False) -> str:
-    """Check ``output`` before any device is built or touched; returns 'absent', 'partial' or 'complete'.
+    """Check ``output`` before any device is built or touched; returns 'absent', 'partial' or
+    'complete': the state of the store this run continues (with ``resume``) or replaces.
 
     An existing output needs ``resume`` or ``overwrite``; a store to resume must be of the right
     kind and have been captured with the same settings and rig (the error names the first
-    difference).
+    difference). With ``resume``, an interrupted ``--overwrite`` (a partial :func:`staging_path`)
+    is the store continued.
     """
     output = Path(output)
     kind = "calibration_capture" if settings.calibration else "capture"
-    state = output_state(output)
+    target = write_target(output, resume=resume, overwrite=overwrite)
+    state = "partial" if (resume and target != output) else output_state(output)
     if state != "absent" and not (resume or overwrite):
         hint = "continue it with --resume or replace it with --overwrite" if state == "partial" else \
             "pass --overwrite to replace it"
         raise OutputExistsError(f"output {str(output)!r} already exists ({state}); {hint}")
     if resume and state != "absent":
-        previous = open_store(output, kind, allow_partial=True)
-        label = f"the {'partial ' if state == 'partial' else ''}store {str(output)!r}"
+        resumed = target if target != output else output
+        previous = open_store(resumed, kind, allow_partial=True)
+        label = f"the {'partial ' if state == 'partial' else ''}store {str(resumed)!r}"
         _compare_settings(previous.settings, _settings_record(settings), label)
         if previous.rig != jsonable(rig.to_dict()):
             raise SettingsError(f"--resume: {label} was captured with a different rig; pass the same --rig file")
@@ -667,12 +694,15 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
 
     ``devices`` are opened here and always closed. With ``resume`` a partial store at ``output``
     is continued (its settings and rig must match, :func:`preflight`); with neither ``resume``
-    nor ``overwrite`` an existing output is an error. ``rendered`` (``--device sim``) supplies
-    the ground truth.
+    nor ``overwrite`` an existing output is an error. With ``overwrite`` an existing store stays
+    until the new capture is complete: the new one is written at :func:`staging_path` and swapped
+    in at the end, so an interrupted re-capture loses nothing (``resume`` continues it).
+    ``rendered`` (``--device sim``) supplies the ground truth.
     """
     output = Path(output)
     kind = "calibration_capture" if settings.calibration else "capture"
     try:
+        target = write_target(output, resume=resume, overwrite=overwrite)
         state = preflight(rig, settings, output, resume=resume, overwrite=overwrite)
         if resume and state == "complete":
             total = len(open_store(output, kind).array("frequencies_mhz"))
@@ -694,10 +724,10 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
                               f"{cam.width_px} x {cam.height_px} px: use the rig file of this camera")
         plan = plan_capture(rig, settings, devices.unit.profile, info.subframes, info.frame_period_min_us)
         if resuming:
-            writer = reopen_in_place(output, kind, CALIBRATION_ARRAYS if settings.calibration else CAPTURE_ARRAYS)
+            writer = reopen_in_place(target, kind, CALIBRATION_ARRAYS if settings.calibration else CAPTURE_ARRAYS)
         else:
             planned, static, specs = _layout(rig, plan, settings.calibration, _truth_arrays(rendered))
-            writer = create_in_place(output, kind, rig=rig.to_dict(), settings=_settings_record(settings),
+            writer = create_in_place(target, kind, rig=rig.to_dict(), settings=_settings_record(settings),
                                      metadata=_metadata(rig, settings, plan, devices), planned=planned, static=static,
                                      progress_axis="frequency", progress_length=len(plan.frequencies_mhz),
                                      overwrite=overwrite, extra_specs=specs)
@@ -726,16 +756,20 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
         bench = devices.bench.report() if devices.bench is not None else None
         writer.update_metadata(sessions=sessions, **({"emulator": bench} if bench else {}))
         store = writer.finalize()
-        return CaptureResult(store.path, True, len(done), len(done), written, devices.retries - retries0,
+        path = store.path
+        if target != output:  # the replaced store goes only now, with the new one complete
+            swap_into_place(target, output)
+            path = output
+        return CaptureResult(path, True, len(done), len(done), written, devices.retries - retries0,
                              time.perf_counter() - t0, plan.hardware_seconds(written))
     except KeyboardInterrupt:
         outcome = "interrupted (Ctrl-C)"
-        raise CaptureInterrupted(_partial_message(writer, output)) from None
+        raise CaptureInterrupted(_partial_message(writer, target, output)) from None
     except DeviceError as exc:
         outcome = f"device fault: {exc}"
         if writer is None:
             raise
-        raise DeviceError(f"{exc}\nstopped: {_partial_message(writer, output)}") from exc
+        raise DeviceError(f"{exc}\nstopped: {_partial_message(writer, target, output)}") from exc
     finally:
         try:
             if writer is not None and outcome != "complete":
@@ -757,12 +791,15 @@ def _end_session(writer, outcome: str, devices: Devices) -> None:
         pass
 
 
-def _partial_message(writer, output: Path) -> str:
+def _partial_message(writer, target: Path, output: Path) -> str:
     if writer is None:
-        return "no store was created"
+        return "no store was created" + (f"; {str(output)!r} is untouched" if target != output else "")
     done = writer.done()
-    return (f"the partial store {str(output)!r} keeps {int(done.sum())} of {done.size} frequencies; "
-            f"continue with the same command and --resume")
+    message = (f"the partial store {str(target)!r} keeps {int(done.sum())} of {done.size} frequencies; "
+               f"continue with the same command and --resume")
+    if target != output:
+        message += f" (the previous store {str(output)!r} is untouched; the new one replaces it when complete)"
+    return message
 
 
 def _format_duration(seconds: float) -> str:

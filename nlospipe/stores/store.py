@@ -230,6 +230,13 @@ def _replace(tmp: Path, path: Path, overwrite: bool) -> None:
         tmp.rename(path)
 
 
+def swap_into_place(new: str | Path, path: str | Path) -> None:
+    """Put the complete store folder ``new`` at ``path``, replacing what is there: the old folder is
+    renamed aside, ``new`` renamed onto ``path``, then the old one removed (put back if the second
+    rename fails)."""
+    _replace(Path(new), Path(path), overwrite=True)
+
+
 @dataclass
 class Store:
     """An opened, validated store (read-only)."""

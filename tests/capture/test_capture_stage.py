@@ -185,6 +185,29 @@ def test_ctrl_c_leaves_a_partial_store_and_resume_completes_it(rigs, tmp_path):
     assert_same_data(tmp_path / "clean.zarr", tmp_path / "c.zarr")
 
 
+def test_an_interrupted_overwrite_keeps_the_old_store_and_resume_replaces_it(rigs, tmp_path):
+    """Regression (issue 11): --overwrite used to delete the old store at its start."""
+    rig = rigs["tiny"]
+    old, _ = run(rig, tmp_path / "c.zarr", frames=2)
+    old_id = open_store(tmp_path / "c.zarr").id
+    run(rig, tmp_path / "clean.zarr")
+    with pytest.raises(CaptureInterrupted, match=r"(?s)c.zarr.new.*keeps 3 of 5.*--resume.*previous store .* untouched"):
+        run(rig, tmp_path / "c.zarr", overwrite=True, progress=InterruptAt(4))
+    kept = open_store(tmp_path / "c.zarr", "capture", verify=True)      # the old capture, whole
+    assert kept.id == old_id and kept.settings["frames"] == 2
+    staged = open_store(tmp_path / "c.zarr.new", allow_partial=True, verify=True)
+    assert staged.array("done").sum() == 3
+    result, _ = run(rig, tmp_path / "c.zarr", resume=True)              # continues the replacement
+    assert result.written_now == 2 and result.path == tmp_path / "c.zarr"
+    assert not (tmp_path / "c.zarr.new").exists() and not (tmp_path / "c.zarr.new.lock").exists()
+    assert open_store(tmp_path / "c.zarr", verify=True).id != old_id
+    assert_same_data(tmp_path / "clean.zarr", tmp_path / "c.zarr")
+    # an uninterrupted overwrite swaps at the end and leaves nothing beside
+    run(rig, tmp_path / "c.zarr", frames=2, overwrite=True)
+    assert open_store(tmp_path / "c.zarr", verify=True).settings["frames"] == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.zarr", "clean.zarr"]
+
+
 def test_calibration_resume_equals_an_uninterrupted_sweep(rigs, tmp_path):
     rig = rigs["tiny"]
     run(rig, tmp_path / "clean.zarr", frames=2, calibration=True)
