@@ -23,6 +23,10 @@ def user_errors(command):
 
         from nlospipe.cli.display import console
 
+        if "no_verify" in kwargs:  # the --no-verify option of the commands that read stores
+            from nlospipe.stores.store import set_read_verification
+
+            set_read_verification(not kwargs["no_verify"])
         try:
             return command(*args, **kwargs)
         except NlosError as exc:
@@ -53,4 +57,6 @@ def load_rig_option(path: Path):
 
 RIG_HELP = "rig description (TOML), e.g. calib/rigs/paper.toml, or a store whose recorded rig to use"
 OUTPUT_HELP = "output store folder (zarr); refused if it exists, unless --overwrite"
+NO_VERIFY_HELP = ("do not check each input array against the checksum its store recorded as it is read "
+                  "(on by default; a mismatch is refused and names the array)")
 OVERWRITE_HELP = "replace an existing output store (only after the new one is complete)"

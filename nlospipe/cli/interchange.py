@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, user_errors
+from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, user_errors
 
 import_app = typer.Typer(help="Convert other tools' files into nlospipe stores (docs/import.md).",
                          no_args_is_help=True)
@@ -69,6 +69,7 @@ def export_tal(
     store: Path = typer.Argument(..., help="transient store to export"),
     output: Path = typer.Option(..., "-o", "--output", help="output y-tal capture file (.hdf5); refused if it "
                                 "exists, unless --overwrite"),
+    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing file (only after the new one "
                                    "is complete)"),
 ):

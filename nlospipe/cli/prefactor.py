@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, user_errors
+from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, user_errors
 
 
 @user_errors
@@ -31,6 +31,7 @@ def prefactor(
     kaiser_beta: float = typer.Option(6.0, "--kaiser-beta", help="lin2014: Kaiser window beta"),
     geometry: str = typer.Option("auto", "--geometry",
                                  help="wall points from the calibration (auto: when it has them) or the rig"),
+    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Solve h = C i for every pixel; write a transient store (electrons per frame per time bin)."""

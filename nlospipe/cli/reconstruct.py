@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, user_errors
+from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, user_errors
 
 THRESHOLD_HELP = ("absolute detection threshold on a column's peak value (albedo x covered fraction; a white "
                   "board filling a voxel face reads about 0.8 on a calibrated rig); default 0.1 for volumes in "
@@ -65,6 +65,7 @@ def reconstruct(
     data_support: str = typer.Option("auto", "--data-support", help="transient input: model only the voxels whose "
                                      "arrival times hold signal in the data for 90 % of the patches that see them: "
                                      "on, off, or auto (on with depth substeps above 1)"),
+    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Reconstruct the hidden volume (albedo x coverage per voxel) with ADMM + IRL1 (paper Alg. 1)."""
@@ -119,6 +120,7 @@ def render(
     output: Path = typer.Option(..., "-o", "--output", help="folder for the TIFF, PNG and PLY files"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
     relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
+    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help="replace existing figures in the folder"),
 ):
     """Write depth (metres) and albedo maps as 32-bit TIFF and PNG, and the surface as PLY."""
@@ -152,6 +154,7 @@ def evaluate(
     as_json: bool = typer.Option(False, "--json", help="print the metrics as one JSON object"),
     against: Path = typer.Option(None, "--against", help="another volume store on the same grid (e.g. the joint "
                                  "reconstruction): also report the median depth difference (m) where both detect"),
+    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
 ):
     """Compare a volume with the ground truth: depth error (m), detection, edges, albedo."""
     from rich.table import Table

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, RIG_HELP, load_rig_option, user_errors
+from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, RIG_HELP, load_rig_option, user_errors
 
 app = typer.Typer(help="Simulate PMD captures of hidden scenes on a rig (no hardware needed).",
                   no_args_is_help=True)
@@ -53,6 +53,7 @@ def capture(
              "default: the transient's own units when they are electrons, else 800, about the paper rig's "
              "letters scene)"),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
+    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Simulate a noisy PMD capture (DN per pixel, frequency and phase) with ground truth."""

@@ -45,7 +45,7 @@ import numpy as np
 from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.stores.schema import KINDS, ArraySpec
 from nlospipe.stores.store import (RECORD_KEY, Store, _fill_value, _replace, _spec_for, build_record,
-                                   check_output_path, jsonable, now_utc, open_store)
+                                   check_output_path, combined_checksum, jsonable, now_utc, open_store)
 
 DONE = "done"
 """Name of the bool array, one entry per slice of the progress axis, that marks committed slices."""
@@ -149,7 +149,9 @@ class InPlaceStore:
                              f"{self.progress_axis} slices are not written (first: {int(missing[0])})")
         record = self.record
         record["metadata"] = dict(record.get("metadata") or {}) | jsonable(metadata)
-        record["checksum"] = Store(self.path, record, self.group).compute_checksum()
+        digests = Store(self.path, record, self.group).array_digests()
+        record["checksum"] = combined_checksum(digests)
+        record["array_checksums"] = {name: "sha256:" + digest.hex() for name, digest in sorted(digests.items())}
         record["complete"] = True
         record["created"] = now_utc()
         self._save_record(record)

@@ -124,16 +124,38 @@ class StoreWriter:
         if data.size:
             array[...] = data
         array.attrs.update({"axes": list(spec.axes), "units": spec.units, "description": spec.doc})
-        hasher = hashlib.sha256()
-        _array_digest(hasher, name, data)
-        self._digests[name] = hasher.digest()
+        self._digests[name] = array_digest(name, data)
         self.written.add(name)
 
     def checksum(self) -> str:
-        combined = hashlib.sha256()
-        for name in sorted(self._digests):
-            combined.update(self._digests[name])
-        return "sha256:" + combined.hexdigest()
+        return combined_checksum(self._digests)
+
+    def array_checksums(self) -> dict[str, str]:
+        return {name: "sha256:" + digest.hex() for name, digest in self._digests.items()}
+
+
+def combined_checksum(digests: dict[str, bytes]) -> str:
+    """The store's content checksum: sha256 over the per-array digests in name order."""
+    combined = hashlib.sha256()
+    for name in sorted(digests):
+        combined.update(digests[name])
+    return "sha256:" + combined.hexdigest()
+
+
+def array_digest(name: str, data: np.ndarray) -> bytes:
+    """sha256 of one array's name, dtype, shape and bytes (little-endian)."""
+    hasher = hashlib.sha256()
+    _array_digest(hasher, name, data)
+    return hasher.digest()
+
+
+_VERIFY_READS = [True]
+
+
+def set_read_verification(enabled: bool) -> None:
+    """Whether stores opened from now on check each array against its recorded checksum as it is
+    read (:meth:`Store.array`; on by default, ``--no-verify`` turns it off)."""
+    _VERIFY_READS[0] = bool(enabled)
 
 
 def _fill_value(dtype: np.dtype):
@@ -159,7 +181,7 @@ def now_utc() -> str:
 
 
 def build_record(kind: str, *, rig: dict | None, settings: dict, inputs=(), metadata: dict | None = None,
-                 complete: bool, checksum: str | None) -> dict:
+                 complete: bool, checksum: str | None, array_checksums: dict[str, str] | None = None) -> dict:
     """A provenance record (see the module docstring), checked to be plain JSON."""
     record = {
         "kind": kind,
@@ -175,6 +197,8 @@ def build_record(kind: str, *, rig: dict | None, settings: dict, inputs=(), meta
         "metadata": jsonable(metadata or {}),
         "checksum": checksum,
     }
+    if array_checksums is not None:
+        record["array_checksums"] = dict(sorted(array_checksums.items()))
     json.dumps(record)  # fail here, not in zarr, on anything that is not JSON
     return record
 
@@ -206,7 +230,7 @@ def create_store(path: str | Path, kind: str, *, rig: dict | None, settings: dic
         if missing:
             raise ValueError(f"a {kind!r} store needs arrays {missing}")
         record = build_record(kind, rig=rig, settings=settings, inputs=inputs, metadata=metadata,
-                              complete=True, checksum=writer.checksum())
+                              complete=True, checksum=writer.checksum(), array_checksums=writer.array_checksums())
         writer.group.attrs[RECORD_KEY] = record
         _replace(tmp, path, overwrite)
     except BaseException:
@@ -244,6 +268,7 @@ class Store:
     path: Path
     record: dict
     group: object
+    verify_reads: bool = True
 
     @property
     def kind(self) -> str:
@@ -273,11 +298,20 @@ class Store:
         return True
 
     def array(self, name: str) -> np.ndarray:
-        """Read array ``name`` fully into memory."""
+        """Read array ``name`` fully into memory; with ``verify_reads`` (the default) check it against
+        the checksum the record holds for it (stores written before per-array checksums have none)."""
+        label = f"store {str(self.path)!r}"
         try:
-            return np.asarray(self.group[name][...])
+            node = self.group[name]
         except KeyError as exc:
-            raise StoreError(f"store {str(self.path)!r} has no array {name!r}") from exc
+            raise StoreError(f"{label} has no array {name!r}") from exc
+        data = _read_array(node, name, label)
+        expected = (self.record.get("array_checksums") or {}).get(name) if self.verify_reads else None
+        if expected is not None and "sha256:" + array_digest(name, data).hex() != expected:
+            raise StoreError(f"{label} is damaged: array {name!r} does not match its recorded checksum (its values "
+                             f"changed after the store was written); re-create the store, or pass --no-verify to "
+                             f"read it anyway")
+        return data
 
     def array_names(self) -> list[str]:
         import zarr
@@ -288,13 +322,40 @@ class Store:
         """How an output store names this one among its ``inputs``."""
         return {"id": self.id, "kind": self.kind, "path": str(self.path), "checksum": self.record.get("checksum")}
 
+    def array_digests(self) -> dict[str, bytes]:
+        """The per-array digests of the arrays as they are on disk now (read without verification)."""
+        label = f"store {str(self.path)!r}"
+        return {name: array_digest(name, _read_array(self.group[name], name, label)) for name in self.array_names()}
+
     def compute_checksum(self) -> str:
-        combined = hashlib.sha256()
-        for name in self.array_names():
-            hasher = hashlib.sha256()
-            _array_digest(hasher, name, self.array(name))
-            combined.update(hasher.digest())
-        return "sha256:" + combined.hexdigest()
+        return combined_checksum(self.array_digests())
+
+
+def _read_array(node, name: str, label: str) -> np.ndarray:
+    """``node[...]``, or a :class:`StoreError` naming the array and its first unreadable chunk."""
+    try:
+        return np.asarray(node[...])
+    except Exception as exc:  # zarr and its codecs raise many types for a damaged chunk
+        text = str(exc) or type(exc).__name__
+        chunk = _first_bad_chunk(node)
+        where = f" at chunk {'/'.join(map(str, chunk))} (chunk grid index)" if chunk is not None else ""
+        raise StoreError(f"{label} is damaged: reading array {name!r} failed{where}: {text[:200]}; re-create the "
+                         f"store or copy it again from its source") from exc
+
+
+def _first_bad_chunk(node) -> tuple[int, ...] | None:
+    """The grid index of the first chunk of ``node`` that cannot be read (None if each reads alone)."""
+    import itertools
+
+    shape, chunks = node.shape, node.chunks
+    grid = [range(-(-n // c)) if n else range(0) for n, c in zip(shape, chunks)]
+    for index in itertools.product(*grid):
+        region = tuple(slice(i * c, min((i + 1) * c, n)) for i, c, n in zip(index, chunks, shape))
+        try:
+            node[region]
+        except Exception:
+            return index
+    return None
 
 
 def _interrupted_swap_hint(path: Path) -> str:
@@ -372,7 +433,7 @@ def open_store(path: str | Path, kind: str | tuple[str, ...] | None = None, *, v
     if not record.get("complete", False) and not allow_partial:
         raise StoreError(f"{label} is partial (its write did not finish); "
                          f"resume or re-create it")
-    store = Store(path, record, group)
+    store = Store(path, record, group, _VERIFY_READS[0])
     for name, spec in KINDS[record["kind"]].items():
         try:
             node = group[name]
@@ -388,10 +449,7 @@ def open_store(path: str | Path, kind: str | tuple[str, ...] | None = None, *, v
     if verify and (record.get("complete", False) or record.get("checksum") is not None):
         # a partial store written in place has no checksum until it is complete
         # (nlospipe.stores.inplace); there is nothing to compare against
-        try:
-            actual = store.compute_checksum()
-        except Exception as exc:
-            raise StoreError(f"{label} is damaged: reading its arrays failed: {exc}") from exc
+        actual = store.compute_checksum()
         if actual != record.get("checksum"):
             raise StoreError(f"{label} is damaged: content checksum {actual[:19]}... does not match the "
                              f"recorded {str(record.get('checksum'))[:19]}...")

@@ -1,0 +1,107 @@
+"""Inputs changed or damaged after they were written are refused by the stages that read them, with a
+message that names the array and no traceback; ``--no-verify`` reads changed values anyway."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from typer.testing import CliRunner
+
+from nlospipe.cli import app
+from nlospipe.stores.store import open_store, set_read_verification
+
+REPO = Path(__file__).resolve().parents[2]
+RIG = REPO / "calib" / "rigs" / "small.toml"
+runner = CliRunner()
+
+
+def invoke(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    result.text = " ".join(result.output.split())
+    return result
+
+
+@pytest.fixture(autouse=True)
+def verification_back_on():
+    yield
+    set_read_verification(True)
+
+
+@pytest.fixture(scope="module")
+def stores(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("damaged")
+    capture, sweep, calibration = folder / "c.zarr", folder / "s.zarr", folder / "cal.zarr"
+    assert invoke("simulate", "capture", "--rig", RIG, "--frames", "4", "-o", capture).exit_code == 0
+    assert invoke("simulate", "calibration", "--rig", RIG, "--frames", "20", "-o", sweep).exit_code == 0
+    assert invoke("calibrate", sweep, "--rig", RIG, "-o", calibration).exit_code == 0
+    return folder, capture, calibration
+
+
+def copy_of(store: Path, folder: Path, name: str) -> Path:
+    import shutil
+
+    target = folder / name
+    shutil.rmtree(target, ignore_errors=True)
+    shutil.copytree(store, target)
+    return target
+
+
+def change(store: Path, name: str, how) -> None:
+    array = zarr.open_group(str(store), mode="r+")[name]
+    array[...] = how(np.asarray(array[...]))
+
+
+@pytest.mark.parametrize("how", [lambda a: 2 * a, np.zeros_like, lambda a: np.where(a == a.flat[7], np.nan, a)],
+                         ids=["doubled", "zeroed", "nan"])
+def test_changed_measurements_are_refused_by_prefactor_and_reconstruct(stores, tmp_path, how):
+    folder, capture, calibration = stores
+    changed = copy_of(capture, tmp_path, "changed.zarr")
+    change(changed, "measurements", how)
+    for args in (("prefactor", changed, "--calibration", calibration, "-o", tmp_path / "t.zarr"),
+                 ("reconstruct", changed, "--calibration", calibration, "-o", tmp_path / "v.zarr")):
+        result = invoke(*args)
+        assert result.exit_code == 1, result.output
+        assert "array 'measurements' does not match its recorded checksum" in result.text
+        assert "--no-verify" in result.text and "Traceback" not in result.output
+    assert not (tmp_path / "t.zarr").exists() and not (tmp_path / "v.zarr").exists()
+
+
+def test_no_verify_reads_changed_values(stores, tmp_path):
+    folder, capture, calibration = stores
+    changed = copy_of(capture, tmp_path, "changed.zarr")
+    change(changed, "measurements", lambda a: 2 * a)
+    result = invoke("prefactor", changed, "--calibration", calibration, "-o", tmp_path / "t.zarr", "--no-verify")
+    assert result.exit_code == 0, result.output
+
+
+def test_a_changed_calibration_is_refused_naming_its_array(stores, tmp_path):
+    folder, capture, calibration = stores
+    changed = copy_of(calibration, tmp_path, "cal-changed.zarr")
+    change(changed, "correlation", lambda a: a * 1.01)
+    result = invoke("reconstruct", capture, "--calibration", changed, "-o", tmp_path / "v.zarr")
+    assert result.exit_code == 1 and "array 'correlation' does not match" in result.text
+
+
+def test_a_truncated_chunk_names_the_array(stores, tmp_path):
+    folder, capture, calibration = stores
+    damaged = copy_of(capture, tmp_path, "truncated.zarr")
+    chunk = next(p for p in sorted((damaged / "measurements").rglob("*")) if p.is_file() and p.name != "zarr.json")
+    chunk.write_bytes(chunk.read_bytes()[:20])
+    for args in (("prefactor", damaged, "--calibration", calibration, "-o", tmp_path / "t.zarr"),
+                 ("reconstruct", damaged, "--calibration", calibration, "-o", tmp_path / "v.zarr"),
+                 ("info", damaged)):
+        result = invoke(*args)
+        assert result.exit_code == 1, result.output
+        assert "measurements" in result.text and "damaged" in result.text and "Traceback" not in result.output
+
+
+def test_stores_record_a_checksum_per_array_that_matches(stores):
+    folder, capture, calibration = stores
+    store = open_store(capture, verify=True)
+    sums = store.record["array_checksums"]
+    assert set(sums) == set(store.array_names())
+    for name in sums:
+        store.array(name)          # every array passes its own check
