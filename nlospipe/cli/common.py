@@ -39,6 +39,16 @@ def user_errors(command):
     return wrapper
 
 
+def with_flag_names(message: str, flags: dict[str, str]) -> str:
+    """``message`` of a settings class with its field names (``tv_weight``) replaced by the command's
+    flags (``--tv``), so a refusal names what the user typed."""
+    import re
+
+    for field, flag in flags.items():
+        message = re.sub(rf"(?<![\w-]){re.escape(field)}(?!\w)", flag, message)
+    return message
+
+
 def load_rig_option(path: Path):
     """A rig file (TOML), or a store folder whose recorded rig is meant (e.g. a capture made with
     ``simulate capture --from-transient``, whose rig exists only in the store)."""

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, user_errors
+from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, user_errors, with_flag_names
 
 
 @user_errors
@@ -43,10 +43,12 @@ def prefactor(
     try:
         heide = Heide2013Settings(lambda_res, lambda_t, lambda_s, huber, iterations, tol)
     except ValueError as exc:
-        raise SettingsError(str(exc)) from exc
+        raise SettingsError(with_flag_names(str(exc), {"iterations": "--iterations", "lambda_res": "--lambda-res",
+                                                       "lambda_t": "--lambda-t", "lambda_s": "--lambda-s",
+                                                       "tol": "--tol", "the Huber threshold": "--huber (the Huber threshold)"})) from exc
     settings = PrefactorSettings(method, tikhonov_lambda, tikhonov_rule, kaiser_beta, heide, geometry)
     summary = run(capture, output, calibration, settings, overwrite, RichProgress())
-    state = "" if summary["converged"] is None else (", converged" if summary["converged"] else ", NOT converged")
+    state = "" if summary["converged"] is None else (", converged" if summary["converged"] else ", stopped at its iteration limit")
     console.print(f"wrote transient store {summary['output']} ({summary['method']}: relative residual "
                   f"{summary['relative_residual']:.4g}, {summary['seconds']:.2f} s{state}, "
                   f"{summary['masked_pixels']} masked pixels)")

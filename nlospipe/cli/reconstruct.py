@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, user_errors
+from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, user_errors, with_flag_names
 
 THRESHOLD_HELP = ("absolute detection threshold on a column's peak value (albedo x covered fraction; a white "
                   "board filling a voxel face reads about 0.8 on a calibrated rig); default 0.1 for volumes in "
@@ -97,7 +97,8 @@ def reconstruct(
                          variant=variant, precondition=precondition, **changes)
         nnls = NNLSSettings(**nnls_changes)
     except ValueError as exc:
-        raise SettingsError(str(exc).replace("max_iter", "--max-iter").replace("l1_weight", "--l1")) from exc
+        raise SettingsError(with_flag_names(str(exc), {"max_iter": "--max-iter", "l1_weight": "--l1", "tv_weight": "--tv",
+                                                       "irl1_rounds": "--irl1-rounds", "variant": "--variant"})) from exc
     if whiten < 0:
         raise SettingsError("--whiten must be >= 0")
     if not 0 <= prune < 1:

@@ -287,10 +287,14 @@ def prefactor(input_path: str | Path, output: str | Path, calibration_path: str 
                   f"{result.chi2:.4g}, {result.seconds:.2f} s")
     if result.converged is False:
         info = result.info
-        progress.note(f"note: {settings.method} did not converge in {result.iterations} iterations "
-                      f"(relative primal residual {info.get('primal_residual', float('nan')):.2e}, dual "
-                      f"{info.get('dual_residual', float('nan')):.2e}; tolerance {settings.heide.tol:g}); "
-                      f"raise --iterations to go further")
+
+        def _e(key: str) -> str:
+            value = info.get(key)
+            return "n/a" if value is None else f"{value:.2e}"
+
+        progress.note(f"note: {settings.method} stopped at its limit of {result.iterations} iterations "
+                      f"(relative primal residual {_e('primal_residual')}, dual {_e('dual_residual')}; tolerance "
+                      f"{settings.heide.tol:g}); raise --iterations to go further")
     masked_list = data.pixel_index[data.masked][:MAX_LISTED_PIXELS].tolist()
     metadata = {k: capture.metadata[k] for k in RIG_METADATA_KEYS if k in capture.metadata} | {
         "source": "prefactor",

@@ -53,7 +53,7 @@ def test_prefactor_each_method(run, method, extra):
     assert result.exit_code == 0, result.output
     assert f"wrote transient store {out}" in result.text and "relative residual" in result.text
     if method == "heide2013":
-        assert "NOT converged" in result.text and "did not converge in 10 iterations" in result.text
+        assert "stopped at its iteration limit" in result.text and "stopped at its limit of 10 iterations" in result.text
     store = open_store(out, "transient", verify=True)
     assert store.metadata["method"] == method and store.array("transient").shape == (374, 199)
     assert invoke("info", "--quick", out).exit_code == 0
@@ -97,7 +97,7 @@ def test_clear_errors_for_bad_input(run, tmp_path):
         (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr",
           "--method", "fft"), "method must be one of heide2013, lin2014, tikhonov"),
         (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr",
-          "--huber", "0"), "Huber threshold must be > 0"),
+          "--huber", "0"), "--huber (the Huber threshold) must be > 0"),
         (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", run / "capture.zarr"),
          "already exists; pass --overwrite"),
     ]

@@ -42,3 +42,24 @@ def test_a_pixel_bin_larger_than_half_the_image_is_refused():
     with pytest.raises(SettingsError, match="--pixel-bin 1000"):
         model.wall_patches(rig, pixel_index, points, normals, 1000)
     assert model.wall_patches(rig, pixel_index, points, normals, 7).count > 1
+
+
+def test_settings_refusals_name_the_flag_not_the_field(tmp_path):
+    """Regression (issue 11): prefactor --iterations 0 was a traceback; reconstruct --tv -1 said tv_weight."""
+    from pathlib import Path
+
+    from nlospipe.cli import app
+
+    runner = CliRunner()
+    rig = Path(__file__).resolve().parents[2] / "calib" / "rigs" / "small.toml"
+    capture, calibration = tmp_path / "c.zarr", tmp_path / "cal.zarr"
+    assert runner.invoke(app, ["simulate", "capture", "--rig", str(rig), "--frames", "2", "-o", str(capture)]).exit_code == 0
+    assert runner.invoke(app, ["simulate", "correlation", "--rig", str(rig), "-o", str(calibration)]).exit_code == 0
+    result = runner.invoke(app, ["prefactor", str(capture), "--calibration", str(calibration), "-o",
+                                 str(tmp_path / "t.zarr"), "--method", "heide2013", "--iterations", "0"])
+    text = " ".join(result.output.split())
+    assert result.exit_code == 1 and "--iterations must be at least 1, got 0" in text and "Traceback" not in text
+    result = runner.invoke(app, ["reconstruct", str(capture), "--calibration", str(calibration), "-o",
+                                 str(tmp_path / "v.zarr"), "--tv", "-1"])
+    text = " ".join(result.output.split())
+    assert result.exit_code == 1 and "--tv must be non-negative" in text and "tv_weight" not in text

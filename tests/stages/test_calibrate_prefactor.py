@@ -53,9 +53,40 @@ def stores(tmp_path_factory, small_rig):
     return paths
 
 
+class EditedStore:
+    """A copy of a store to edit as a writer would have written it: ``with`` it, change arrays, and on
+    exit its record's checksums are recomputed (the stages verify every array they read)."""
+
+    def __init__(self, src, dst):
+        shutil.copytree(src, dst)
+        self.path = dst
+        self.group = zarr.open_group(str(dst), mode="r+")
+
+    def __getitem__(self, name):
+        return self.group[name]
+
+    def __setitem__(self, name, value):
+        self.group[name] = value
+
+    def __delitem__(self, name):
+        del self.group[name]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        from nlospipe.stores.store import RECORD_KEY, Store, combined_checksum
+
+        record = dict(self.group.attrs[RECORD_KEY])
+        digests = Store(self.path, record, self.group).array_digests()
+        record["checksum"] = combined_checksum(digests)
+        record["array_checksums"] = {name: "sha256:" + d.hex() for name, d in sorted(digests.items())}
+        self.group.attrs[RECORD_KEY] = record
+
+
 def copy_store(src, dst):
-    shutil.copytree(src, dst)
-    return zarr.open_group(str(dst), mode="r+")
+    """A copy of ``src`` at ``dst`` to edit inside ``with`` (:class:`EditedStore`)."""
+    return EditedStore(src, dst)
 
 
 def test_calibrate_writes_c_spectrum_and_fit(stores, small_rig):
@@ -74,13 +105,13 @@ def test_calibrate_writes_c_spectrum_and_fit(stores, small_rig):
 
 
 def test_calibrate_rejects_saturated_rows_and_fills_them(stores, small_rig, tmp_path):
-    group = copy_store(stores["sweep"], tmp_path / "sat.zarr")
-    sat = group["saturated_fraction"][...]
-    sat[:, 11, 0] = 0.2                           # 65 MHz at 0 deg
-    group["saturated_fraction"][...] = sat
-    intensity = group["intensity"][...]
-    intensity[:, 4, 1] *= 1.5                     # 30 MHz at 90 deg: taps above 0.8 of full scale
-    group["intensity"][...] = intensity
+    with copy_store(stores["sweep"], tmp_path / "sat.zarr") as group:
+        sat = group["saturated_fraction"][...]
+        sat[:, 11, 0] = 0.2                           # 65 MHz at 0 deg
+        group["saturated_fraction"][...] = sat
+        intensity = group["intensity"][...]
+        intensity[:, 4, 1] *= 1.5                     # 30 MHz at 90 deg: taps above 0.8 of full scale
+        group["intensity"][...] = intensity
     notes = Notes()
     calibrate(tmp_path / "sat.zarr", tmp_path / "c.zarr", small_rig, progress=notes)
     store = open_store(tmp_path / "c.zarr", "calibration")
@@ -134,14 +165,14 @@ def test_prefactor_output_has_the_layout_of_simulate_transient(stores):
 @pytest.mark.parametrize("settings", [PrefactorSettings("tikhonov"), PrefactorSettings("lin2014"), FAST_HEIDE],
                          ids=lambda s: s.method)
 def test_saturated_and_non_finite_pixels_are_masked_never_nan(stores, tmp_path, settings):
-    group = copy_store(stores["capture"], tmp_path / "bad.zarr")
-    h = group["measurements"][...]
-    saturated = group["saturated"][...]
-    saturated[5, 7, 3, 0] = True
-    h[9, 10, 0, 1] = np.nan
-    h[10, 4, 22, 0] = np.inf
-    group["measurements"][...] = h
-    group["saturated"][...] = saturated
+    with copy_store(stores["capture"], tmp_path / "bad.zarr") as group:
+        h = group["measurements"][...]
+        saturated = group["saturated"][...]
+        saturated[5, 7, 3, 0] = True
+        h[9, 10, 0, 1] = np.nan
+        h[10, 4, 22, 0] = np.inf
+        group["measurements"][...] = h
+        group["saturated"][...] = saturated
     notes = Notes()
     summary = prefactor(tmp_path / "bad.zarr", tmp_path / "t.zarr", stores["calib"], settings, progress=notes)
     store = open_store(tmp_path / "t.zarr", "transient")
@@ -155,8 +186,8 @@ def test_saturated_and_non_finite_pixels_are_masked_never_nan(stores, tmp_path, 
 
 
 def test_all_pixels_masked_is_an_error(stores, tmp_path):
-    group = copy_store(stores["capture"], tmp_path / "bad.zarr")
-    group["saturated"][...] = np.ones(group["saturated"].shape, bool)
+    with copy_store(stores["capture"], tmp_path / "bad.zarr") as group:
+        group["saturated"][...] = np.ones(group["saturated"].shape, bool)
     with pytest.raises(NlosError, match="no usable pixel"):
         prefactor(tmp_path / "bad.zarr", tmp_path / "t.zarr", stores["calib"], PrefactorSettings("tikhonov"))
 
@@ -165,7 +196,7 @@ def test_prefactor_reports_non_convergence(stores, tmp_path):
     notes = Notes()
     settings = PrefactorSettings("heide2013", heide=Heide2013Settings(iterations=2, tol=1e-8))
     summary = prefactor(stores["capture"], tmp_path / "t.zarr", stores["calib"], settings, progress=notes)
-    assert summary["converged"] is False and "did not converge in 2 iterations" in notes.text
+    assert summary["converged"] is False and "stopped at its limit of 2 iterations" in notes.text
     assert open_store(tmp_path / "t.zarr").metadata["converged"] is False
 
 
@@ -253,8 +284,8 @@ def test_tikhonov_time_response_is_its_filter(stores):
 
 def test_zero_signal_writes_no_time_response(stores, tmp_path):
     """With nothing to recover heide2013 returns zeros; no response is stored and reconstruct falls back."""
-    group = copy_store(stores["capture"], tmp_path / "dark.zarr")
-    group["measurements"][...] = np.zeros(group["measurements"].shape, np.float32)
+    with copy_store(stores["capture"], tmp_path / "dark.zarr") as group:
+        group["measurements"][...] = np.zeros(group["measurements"].shape, np.float32)
     out = prefactor(tmp_path / "dark.zarr", tmp_path / "dark-t.zarr", stores["calib"], FAST_HEIDE)
     store = open_store(out["output"])
     assert not store.has("resolution") and not np.any(store.array("transient"))

@@ -69,8 +69,10 @@ class Heide2013Settings:
             raise ValueError("lambda_t and lambda_s must be >= 0")
         if self.huber <= 0:
             raise ValueError("the Huber threshold must be > 0")
-        if self.iterations < 0 or self.tol < 0:
-            raise ValueError("iterations and tol must be >= 0")
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be at least 1, got {self.iterations}")
+        if self.tol < 0:
+            raise ValueError("tol must be >= 0")
 
 
 class RowsTimesMatrix(Linop):
