@@ -10,6 +10,7 @@ import typer
 
 from nlospipe import __version__
 from nlospipe.cli import bench as _bench
+from nlospipe.cli import cache as _cache
 from nlospipe.cli import calibrate as _calibrate
 from nlospipe.cli import capture as _capture
 from nlospipe.cli import info as _info
@@ -29,6 +30,7 @@ app = typer.Typer(
 app.add_typer(_simulate.app, name="simulate")
 app.add_typer(_interchange.import_app, name="import")
 app.add_typer(_interchange.export_app, name="export")
+app.add_typer(_cache.app, name="cache")
 app.command("reconstruct")(_reconstruct.reconstruct)
 app.command("render")(_reconstruct.render)
 app.command("evaluate")(_reconstruct.evaluate)

@@ -35,6 +35,10 @@ def user_errors(command):
         except KeyboardInterrupt:
             console.print("[bold red]interrupted[/]: no output store was written")
             raise typer.Exit(130) from None
+        except OSError as exc:  # a read or write the stage did not expect to fail (disk full, permissions)
+            where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+            console.print(f"[bold red]error:[/] {escape(exc.strerror or str(exc))}{escape(where)}")
+            raise typer.Exit(1) from None
 
     return wrapper
 

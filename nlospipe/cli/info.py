@@ -57,7 +57,7 @@ def info(
             console.print(f"  {key}: {value}")
     table = Table(title="arrays", show_lines=False)
     for column in ("name", "shape", "dtype", "axes", "units"):
-        table.add_column(column)
+        table.add_column(column, overflow="fold")  # whole names even at 80 columns
     for name in opened.array_names():
         node = opened.group[name]
         attrs = dict(node.attrs)

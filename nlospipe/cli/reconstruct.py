@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Optional
 
 import typer
 
@@ -28,6 +29,10 @@ def reconstruct(
     kernel: str = typer.Option("linear", "--kernel", help="time kernel of P: linear (2 bins) or gaussian (pulse)"),
     operator: str = typer.Option("sparse", "--operator", help="sparse (cached CSR matrix) or procedural (matrix-free)"),
     max_memory: float = typer.Option(8.0, "--max-memory", help="refuse a sparse P above this many GB"),
+    cache_dir: Optional[Path] = typer.Option(
+        None, "--cache-dir", help="folder of the operator cache (default: $NLOSPIPE_CACHE, else operators/ beside "
+                                  "the input, else ~/.cache/nlospipe/operators when the input's folder is read-only; "
+                                  "see 'nlospipe cache')"),
     crop_time: bool = typer.Option(False, "--crop-time/--full-window", help="drop time bins no path reaches (exact; measured: no faster, see docs/benchmarks.md)"),
     prune: float = typer.Option(1e-3, "--prune", help="drop voxels whose strongest g is below this fraction of the maximum"),
     coarse_to_fine: int = typer.Option(0, "--coarse-to-fine", help="N > 1: first solve with voxels N times the edge, "
@@ -110,7 +115,8 @@ def reconstruct(
     settings = ReconstructSettings(voxel_size_m=voxel_size, pixel_bin=pixel_bin, kernel=kernel, operator=operator,
                                    max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
                                    time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine,
-                                   depth_substeps=depth_substeps, solver=solver_name, data_support=data_support)
+                                   depth_substeps=depth_substeps, solver=solver_name, data_support=data_support,
+                                   cache_dir=str(cache_dir) if cache_dir is not None else None)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress(), nnls)
     console.print(f"wrote volume store {path}")
 

@@ -770,6 +770,12 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
         if writer is None:
             raise
         raise DeviceError(f"{exc}\nstopped: {_partial_message(writer, target, output)}") from exc
+    except OSError as exc:  # disk full, or the output's folder became read-only: what is done stays
+        outcome = f"write failed: {exc.strerror or exc}"
+        if writer is None:
+            raise StoreError(f"cannot write {str(target)!r}: {exc.strerror or exc}") from exc
+        raise StoreError(f"writing {str(target)!r} failed: {exc.strerror or exc}; stopped: "
+                         f"{_partial_message(writer, target, output)}") from exc
     finally:
         try:
             if writer is not None and outcome != "complete":

@@ -312,11 +312,16 @@ def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Pat
     if cache is not None:
         from nlospipe.stores.store import create_store
 
-        with create_store(cache, "operator", rig=None, settings={"kernel": geom.kernel},
-                          metadata={"geometry_hash": geom.geometry_hash(), "shape": list(matrix.shape),
-                                    "grid": geom.grid.to_dict(), "oshape": list(geom.oshape)},
-                          overwrite=True) as out:
-            out.put("data", matrix.data)
-            out.put("indices", matrix.indices)
-            out.put("indptr", matrix.indptr.astype(np.int64))
+        try:
+            with create_store(cache, "operator", rig=None, settings={"kernel": geom.kernel},
+                              metadata={"geometry_hash": geom.geometry_hash(), "shape": list(matrix.shape),
+                                        "grid": geom.grid.to_dict(), "oshape": list(geom.oshape)},
+                              overwrite=True) as out:
+                out.put("data", matrix.data)
+                out.put("indices", matrix.indices)
+                out.put("indptr", matrix.indptr.astype(np.int64))
+        except OSError as exc:  # disk full, a folder that became read-only: the operator is in memory
+            progress.note(f"note: could not cache the operator in {str(cache.parent)!r} ({exc.strerror or exc}); "
+                          f"continuing without the cache")
+            cache = None
     return op, info | {"reused": False, "cache": str(cache) if cache else None, "nnz": int(matrix.nnz)}

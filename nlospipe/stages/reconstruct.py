@@ -23,7 +23,7 @@ from nlospipe.rig.geometry import MAX_DEPTH_SUBSTEPS, auto_depth_substeps, laser
 from nlospipe.solvers.admm import ADMMSettings, solve_irl1
 from nlospipe.solvers.linop import Compose, Linop
 from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
-from nlospipe.stages import data_support, model, refine
+from nlospipe.stages import data_support, model, operator_cache, refine
 from nlospipe.stages.refine import Refinement
 from nlospipe.stores.store import Store, check_output_path, create_store, open_store
 
@@ -72,6 +72,7 @@ class ReconstructSettings:
     depth_substeps: int = 0
     solver: str = "auto"
     data_support: str = "auto"
+    cache_dir: str | None = None
 
     def __post_init__(self):
         if self.data_support not in ("auto", "on", "off"):
@@ -365,8 +366,13 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         progress.note(f"data support: {int(allowed.sum())} of {grid.size} voxels have signal at their arrival times")
     geom = model.transport_geometry(rig, patches, grid, time_ns, settings.kernel, voxels)
     # a P restricted by the data (coarse-to-fine, data support) is the input's own: not cached
-    cache = (Path(input_path).resolve().parent / "operators"
-             if settings.operator == "sparse" and active is None and not carve else None)
+    cache = None
+    if settings.operator == "sparse" and active is None and not carve:
+        cache, cache_note = operator_cache.resolve_cache_dir(input_path, settings.cache_dir)
+        if cache_note:
+            progress.note(cache_note)
+            if not operator_cache.writable(cache):
+                cache = None
     p_op, op_info = model.build_operator(geom, settings.operator, cache, settings.max_memory_gb, progress)
     info["operator"] = op_info
     # an empty patch (all pixels masked) gets zero weight: zero its data and its rows

@@ -35,6 +35,7 @@ from __future__ import annotations
 import datetime as _dt
 import hashlib
 import json
+import os
 import shlex
 import shutil
 import sys
@@ -88,13 +89,39 @@ def _spec_for(kind: str, name: str, extra: dict[str, ArraySpec]) -> ArraySpec:
     raise ValueError(f"array {name!r} has no spec for a {kind!r} store; pass it in extra_specs")
 
 
+def folder_writable(folder: str | Path) -> bool:
+    """Whether a file can be created in ``folder`` (or, where it does not exist yet, in its nearest
+    existing parent, which would hold it): tried, not guessed from permission bits (root, read-only
+    mounts)."""
+    import tempfile
+
+    folder = Path(folder)
+    while not folder.exists():
+        if folder.parent == folder:
+            return False
+        folder = folder.parent
+    if not folder.is_dir():
+        return False
+    try:
+        handle, probe = tempfile.mkstemp(prefix=".nlospipe-write-test-", dir=folder)
+    except OSError:
+        return False
+    os.close(handle)
+    os.unlink(probe)
+    return True
+
+
 def check_output_path(path: str | Path, overwrite: bool) -> Path:
-    """Fail early, before any work, if ``path`` exists and ``overwrite`` is false."""
+    """Fail early, before any work, if ``path`` exists and ``overwrite`` is false, or if its folder
+    cannot be written."""
     path = Path(path)
     if path.exists() and not overwrite:
         raise OutputExistsError(f"output {str(path)!r} already exists; pass --overwrite to replace it")
     if path.exists() and not path.is_dir():
         raise StoreError(f"output {str(path)!r} exists and is not a store folder; refusing to replace it")
+    if not folder_writable(path.parent):
+        raise StoreError(f"cannot write the output {str(path)!r}: its folder {str(path.parent)!r} cannot be written "
+                         f"(read-only, or a file is in the way); choose another -o")
     return path
 
 
@@ -233,6 +260,10 @@ def create_store(path: str | Path, kind: str, *, rig: dict | None, settings: dic
                               complete=True, checksum=writer.checksum(), array_checksums=writer.array_checksums())
         writer.group.attrs[RECORD_KEY] = record
         _replace(tmp, path, overwrite)
+    except OSError as exc:  # disk full, a folder that became read-only
+        shutil.rmtree(tmp, ignore_errors=True)
+        kept = f"; the existing {str(path)!r} is untouched" if path.exists() else ""
+        raise StoreError(f"writing {str(path)!r} failed: {exc.strerror or exc}; nothing was written{kept}") from exc
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -208,6 +208,31 @@ def test_an_interrupted_overwrite_keeps_the_old_store_and_resume_replaces_it(rig
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.zarr", "clean.zarr"]
 
 
+def test_disk_full_during_a_capture_keeps_a_resumable_partial_store(rigs, tmp_path, monkeypatch):
+    """Regression (issue 11): a full disk was a traceback; now it says the partial store is resumable."""
+    import errno
+
+    from nlospipe.errors import StoreError
+    from nlospipe.stores import inplace
+
+    rig = rigs["tiny"]
+    run(rig, tmp_path / "clean.zarr")
+    real, calls = inplace.InPlaceStore.commit, [0]
+
+    def commit_until_full(self, index):
+        calls[0] += 1
+        if calls[0] == 3:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, index)
+
+    monkeypatch.setattr(inplace.InPlaceStore, "commit", commit_until_full)
+    with pytest.raises(StoreError, match=r"(?s)No space left on device.*keeps 2 of 5 frequencies.*--resume"):
+        run(rig, tmp_path / "c.zarr")
+    monkeypatch.setattr(inplace.InPlaceStore, "commit", real)
+    run(rig, tmp_path / "c.zarr", resume=True)
+    assert_same_data(tmp_path / "clean.zarr", tmp_path / "c.zarr")
+
+
 def test_calibration_resume_equals_an_uninterrupted_sweep(rigs, tmp_path):
     rig = rigs["tiny"]
     run(rig, tmp_path / "clean.zarr", frames=2, calibration=True)

@@ -105,3 +105,39 @@ def test_stores_record_a_checksum_per_array_that_matches(stores):
     assert set(sums) == set(store.array_names())
     for name in sums:
         store.array(name)          # every array passes its own check
+
+
+@pytest.mark.parametrize("command", ["simulate-capture", "calibrate", "prefactor", "reconstruct"])
+def test_an_unwritable_output_folder_is_refused_before_any_work(stores, command):
+    """Regression (issue 11): a read-only output folder was a traceback, for reconstruct after the solve.
+    /proc cannot hold new files even for root, which the permission bits of a test folder cannot show."""
+    folder, capture, calibration = stores
+    out = "/proc/nlospipe-test/out.zarr"
+    args = {"simulate-capture": ("simulate", "capture", "--rig", RIG, "-o", out),
+            "calibrate": ("calibrate", folder / "s.zarr", "--rig", RIG, "-o", out),
+            "prefactor": ("prefactor", capture, "--calibration", calibration, "-o", out),
+            "reconstruct": ("reconstruct", capture, "--calibration", calibration, "-o", out)}[command]
+    result = invoke(*args)
+    assert result.exit_code == 1, result.output
+    assert "cannot be written" in result.text and "Traceback" not in result.output
+    assert "operator P" not in result.text          # refused before the model was built
+
+
+def test_disk_full_while_writing_leaves_the_old_output_and_says_so(stores, tmp_path, monkeypatch):
+    import errno
+
+    from nlospipe.stores import store as store_module
+
+    folder, capture, calibration = stores
+    out = tmp_path / "t.zarr"
+    assert invoke("prefactor", capture, "--calibration", calibration, "-o", out).exit_code == 0
+    old_id = open_store(out).id
+
+    def full(self, name, data, chunks=None):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(store_module.StoreWriter, "put", full)
+    result = invoke("prefactor", capture, "--calibration", calibration, "-o", out, "--overwrite")
+    assert result.exit_code == 1 and "No space left on device" in result.text
+    assert "nothing was written" in result.text and "untouched" in result.text and "Traceback" not in result.output
+    assert open_store(out).id == old_id and sorted(p.name for p in tmp_path.iterdir()) == ["t.zarr"]

@@ -1,0 +1,98 @@
+"""Where the operator cache goes (--cache-dir, NLOSPIPE_CACHE, beside the input, the user cache) and
+``nlospipe cache list|clean``."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from nlospipe.cli import app
+from nlospipe.errors import NlosError
+from nlospipe.stages import operator_cache
+from nlospipe.stages.operator_cache import CACHE_ENV, resolve_cache_dir
+
+REPO = Path(__file__).resolve().parents[2]
+RIG = REPO / "calib" / "rigs" / "small.toml"
+runner = CliRunner()
+
+
+def invoke(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    result.text = " ".join(result.output.split())
+    return result
+
+
+@pytest.fixture
+def no_env(monkeypatch, tmp_path):
+    monkeypatch.delenv(CACHE_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+
+
+def test_the_cache_goes_beside_the_input_by_default(no_env, tmp_path):
+    folder, note = resolve_cache_dir(tmp_path / "data" / "t.zarr")
+    assert folder == (tmp_path / "data" / "operators").resolve() and note is None
+
+
+def test_explicit_and_environment_folders_win_and_must_be_writable(no_env, monkeypatch, tmp_path):
+    assert resolve_cache_dir(tmp_path / "t.zarr", tmp_path / "mine")[0] == tmp_path / "mine"
+    monkeypatch.setenv(CACHE_ENV, str(tmp_path / "env"))
+    assert resolve_cache_dir(tmp_path / "t.zarr")[0] == tmp_path / "env"
+    assert resolve_cache_dir(tmp_path / "t.zarr", tmp_path / "mine")[0] == tmp_path / "mine"
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    with pytest.raises(NlosError, match=r"\(\$NLOSPIPE_CACHE\) cannot be written"):
+        monkeypatch.setenv(CACHE_ENV, str(blocker / "sub"))
+        resolve_cache_dir(tmp_path / "t.zarr")
+    with pytest.raises(NlosError, match="--cache-dir"):
+        resolve_cache_dir(tmp_path / "t.zarr", blocker / "sub")
+
+
+def test_a_read_only_input_folder_falls_back_to_the_user_cache_with_a_note(no_env, monkeypatch, tmp_path):
+    real = operator_cache.writable
+    data = tmp_path / "dataset"
+    monkeypatch.setattr(operator_cache, "writable", lambda f: not str(Path(f)).startswith(str(data)) and real(f))
+    folder, note = resolve_cache_dir(data / "t.zarr")
+    assert folder == tmp_path / "xdg" / "nlospipe" / "operators"
+    assert "read-only" in note and str(folder) in note
+
+
+def test_writable_is_tried_not_guessed(tmp_path):
+    assert operator_cache.writable(tmp_path / "not" / "yet")
+    (tmp_path / "f").write_text("")
+    assert not operator_cache.writable(tmp_path / "f")
+    assert not operator_cache.writable(Path("/proc/nlospipe-cache"))
+
+
+def test_reconstruct_uses_cache_dir_and_cache_list_and_clean_see_it(no_env, tmp_path):
+    capture, calibration = tmp_path / "c.zarr", tmp_path / "cal.zarr"
+    assert invoke("simulate", "capture", "--rig", RIG, "--frames", "2", "-o", capture).exit_code == 0
+    assert invoke("simulate", "correlation", "--rig", RIG, "-o", calibration).exit_code == 0
+    cache = tmp_path / "cache"
+    result = invoke("reconstruct", capture, "--calibration", calibration, "-o", tmp_path / "v.zarr",
+                    "--cache-dir", cache, "--max-iter", "2", "--irl1-rounds", "1")
+    assert result.exit_code == 0, result.output
+    cached = sorted(cache.glob("P-*.zarr"))
+    assert len(cached) == 1 and not (tmp_path / "operators").exists()
+    # a temporary left by a killed write, old enough to be stale, and a young one (maybe still writing)
+    stale, young = cache / "P-0123.zarr.tmp-aaaaaaaaaaaa", cache / "P-4567.zarr.tmp-bbbbbbbbbbbb"
+    stale.mkdir()
+    young.mkdir()
+    hours_ago = time.time() - 2 * 3600
+    os.utime(stale, (hours_ago, hours_ago))
+    kinds = {e.path.name: (e.kind, e.detail) for e in operator_cache.list_entries([cache])}
+    assert kinds[stale.name] == ("temporary", "left from an interrupted write")
+    assert kinds[young.name] == ("temporary", "being written (young)") and kinds[cached[0].name][0] == "operator"
+    result = invoke("cache", "list", cache)
+    assert result.exit_code == 0 and "3 entries" in result.text
+    result = invoke("cache", "clean", cache)
+    assert result.exit_code == 0 and "removed 1 entries" in result.text
+    assert not stale.exists() and young.exists() and cached[0].exists()
+    result = invoke("cache", "clean", cache, "--older-than", "1")
+    assert cached[0].exists()                                   # written just now
+    result = invoke("cache", "clean", cache, "--all")
+    assert result.exit_code == 0 and not cached[0].exists()
+    assert invoke("cache", "list", tmp_path / "nowhere").exit_code == 1
