@@ -175,6 +175,10 @@ def evaluate(
         typer.echo(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                for k, v in metrics.items()}))
         return
+    if metrics.get("detected_columns") == 0:
+        console.print(f"warning: no column reaches the detection threshold ({metrics['threshold']:.4g}): the depth "
+                      f"map is empty and the depth metrics are undefined; lower --threshold, or read the volume "
+                      f"relative to itself with --relative 0.2")
     table = Table(title=f"{volume} against {truth}")
     table.add_column("metric")
     table.add_column("value", justify="right")

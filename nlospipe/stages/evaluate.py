@@ -13,7 +13,8 @@ others). The headline numbers, as a user sees them with the default detection:
 Further metrics:
 
 * depth error ``|peak depth - true depth|`` over occupied columns: mean, median, 90th
-  percentile, fraction within 5 cm and within 15 cm, and the signed mean (bias);
+  percentile, fraction within 5 cm and within 15 cm, and the signed mean (bias); all NaN when no
+  column is detected (the depth map is empty);
 * detection recall: fraction of occupied columns whose confidence reaches the threshold;
   false positives: fraction of empty columns that reach it (and their count);
 * lateral edge error: symmetric mean distance (metres) between the boundary columns of
@@ -34,6 +35,9 @@ from nlospipe.errors import NlosError
 from nlospipe.grid import VoxelGrid
 from nlospipe.stages.surface import DEFAULT_RELATIVE, surface_maps, volume_detection
 from nlospipe.stores.store import open_store
+
+DEPTH_KEYS = ("depth_mean_m", "depth_median_m", "depth_p90_m", "depth_bias_m", "within_5cm", "within_15cm")
+"""Depth-error metrics; NaN when no column is detected (there is no depth map to measure)."""
 
 GOOD_DEPTH_M = 0.10
 """A detected occupied column counts towards ``recall_10cm`` when its depth error is at most this."""
@@ -89,6 +93,9 @@ def compare(volume: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray, truth_
     else:
         for key in ("depth_mean_m", "depth_median_m", "depth_p90_m", "depth_bias_m", "within_5cm", "within_15cm",
                     "recall", "albedo_scale", "albedo_rel_error", "edge_error_m"):
+            out[key] = math.nan
+    if not maps.detected.any():  # no depth map: a depth "error" of undetected columns would mislead
+        for key in DEPTH_KEYS:
             out[key] = math.nan
     out["false_positive_columns"] = int((maps.detected & empty).sum())
     out["detected_columns"] = int(maps.detected.sum())

@@ -122,6 +122,32 @@ def wall_patches(rig: Rig, pixel_index: np.ndarray, wall_points: np.ndarray, wal
     return WallPatches(label.astype(np.int64), points, normals, bin_px)
 
 
+NOISE_ONLY_Z2 = 1.5
+"""A capture whose mean ``(h / sigma)^2`` is below this holds hardly more than noise: an empty scene
+reads 1.26-1.29 (``simulate capture --scene empty``, 10 frames, small and paper rigs; 1 would be
+pure white noise), the small rig's letters at 0.192 of its exposure 1.9, at full exposure 5.4,
+the paper rig's letters 7.6."""
+
+
+def signal_warning(measurements: np.ndarray, variance: np.ndarray | None, frames, label: str) -> str | None:
+    """A warning when a capture's ``measurements`` (N, M) DN hold no signal: all zero, or (with the
+    store's one-frame ``variance`` and ``frames``) a mean ``(h / sigma)^2`` below :data:`NOISE_ONLY_Z2`."""
+    usable = np.isfinite(measurements)
+    if not np.any(measurements[usable]):
+        return f"warning: {label} is all zero: there is no signal to reconstruct"
+    if variance is None or not isinstance(frames, (int, float)) or frames < 1:
+        return None
+    var = variance / float(frames)
+    good = usable & np.isfinite(var) & (var > 0)
+    if not good.any():
+        return None
+    z2 = float(np.mean(measurements[good] ** 2 / var[good]))
+    if z2 < NOISE_ONLY_Z2:
+        return (f"warning: {label} is hardly above its noise (mean (h / sigma)^2 = {z2:.2f}; noise alone reads "
+                f"about 1.3): the result will show mostly noise. Check the laser, the exposure and the frames")
+    return None
+
+
 def pixel_gain(rig: Rig, pixel_index: np.ndarray) -> np.ndarray:
     """The known per-pixel gain (cos^4 fall-off) of the valid pixels, (N,)."""
     return vignetting(rig)[pixel_index[:, 0], pixel_index[:, 1]]

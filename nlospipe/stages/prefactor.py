@@ -31,12 +31,13 @@ from nlospipe.progress import QUIET
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings
 from nlospipe.stages.calibrate import check_same_rig
-from nlospipe.stages.model import capture_wall_map
+from nlospipe.stages.model import capture_wall_map, signal_warning
 from nlospipe.stores.schema import OPTIONAL_ARRAYS, TRUTH_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store, open_store
 
 METHODS = ("heide2013", "lin2014", "tikhonov")
-RIG_METADATA_KEYS = ("grid", "signal_constant_e_m2", "ambient_electrons_on_axis", "gain_e_per_dn", "full_scale_dn")
+RIG_METADATA_KEYS = ("grid", "signal_constant_e_m2", "ambient_electrons_on_axis", "gain_e_per_dn", "full_scale_dn",
+                     "integration_time_ms")
 MAX_LISTED_PIXELS = 1000
 
 
@@ -278,6 +279,11 @@ def prefactor(input_path: str | Path, output: str | Path, calibration_path: str 
     if n_masked:
         detail = ", ".join(f"{count} {why}" for why, count in data.reasons.items() if count)
         progress.note(f"masked {n_masked} of {len(data.masked)} pixels ({detail}); their transient is 0")
+    warning = signal_warning(data.measurements[~data.masked],
+                             None if data.noise_std is None else data.noise_std[~data.masked] ** 2,
+                             1, f"the capture {str(input_path)!r}")
+    if warning:
+        progress.note(warning)
     t_load = time.perf_counter() - t0
     result, recovery = run_method(data, settings, progress)
     transient = np.zeros((len(data.masked), data.correlation.shape[1]), np.float32)

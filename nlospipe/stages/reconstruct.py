@@ -254,6 +254,17 @@ class Problem:
     column_norms: np.ndarray
 
 
+def exposure_scale(store: Store, rig: Rig) -> float:
+    """The input's exposure per frame over the rig's ``sensor.integration_time_ms``: a capture on the
+    hardware (or ``--device sim``) records the shutter it used as ``metadata.integration_time_ms``,
+    which the unit caps at 1.92 ms against the rig files' 10 ms; P assumes the rig's. 1 when the
+    store records none (simulated or imported data)."""
+    recorded = store.metadata.get("integration_time_ms")
+    if not isinstance(recorded, (int, float)) or not recorded > 0:
+        return 1.0
+    return float(recorded) / rig.settings.sensor.integration_time_ms
+
+
 def rig_of(store: Store) -> Rig:
     if not store.rig:
         raise StoreError(f"store {str(store.path)!r} records no rig")
@@ -292,6 +303,8 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             values[source.array("masked").astype(bool)] = np.nan
         time_ns = source.array("time_ns")
         correlation = None
+        if not np.any(np.nan_to_num(values)):
+            progress.note(f"warning: the transient {str(input_path)!r} is all zero: there is no signal to reconstruct")
     else:
         if calibration_path is None:
             raise NlosError(f"{str(input_path)!r} is a capture store: pass --calibration CALIB.zarr "
@@ -316,6 +329,11 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         bad = saturated.reshape(len(pixel_index), -1).any(axis=1)
         info["saturated_pixels"] = int(bad.sum())
         values[bad] = np.nan
+        variance = source.array("variance")[pixel_index[:, 0], pixel_index[:, 1]].reshape(values.shape)
+        warning = model.signal_warning(values, variance.astype(np.float64), source.metadata.get("frames"),
+                                       f"the capture {str(input_path)!r}")
+        if warning:
+            progress.note(warning)
     substeps = resolve_depth_substeps(settings, rig, edge, time_ns)
     grid = volume_grid(rig, edge, substeps)
     info["depth_substeps"] = substeps
@@ -324,7 +342,13 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     info["masked_pixels"] = int((~finite).sum())
     if not finite.any():
         raise NlosError(f"{str(input_path)!r}: no usable pixel (all saturated or not finite)")
-    values = values / model.pixel_gain(rig, pixel_index)[:, None]
+    exposure = exposure_scale(source, rig)
+    if abs(exposure - 1.0) > 1e-6:
+        info["exposure_scale"] = exposure
+        progress.note(f"the input was exposed {exposure:.3g} of the rig's integration time "
+                      f"({rig.settings.sensor.integration_time_ms:g} ms); its data are scaled to the rig's exposure, "
+                      f"so the volume reads in albedo units")
+    values = values / (exposure * model.pixel_gain(rig, pixel_index)[:, None])
     patches = model.wall_patches(rig, pixel_index, points, normals, pixel_bin)
     data, counts = patches.average(np.where(finite[:, None], values, 0.0), finite)
     margin = 3.0 * rig.settings.laser.pulse_fwhm_ns / 2.3548 if settings.kernel == "gaussian" else 0.0
