@@ -196,14 +196,33 @@ def wall_legs(x: np.ndarray, x_sq: np.ndarray, w: np.ndarray, n_w: np.ndarray) -
     return distance, projection
 
 
+EARLY_REFUSAL_FACTOR = 2.0
+"""The early estimate (:func:`early_operator_gb`) refuses only above this many times ``--max-memory``:
+pruning and cropping may remove part of the bound (on the paper rig at 5 cm the bound was 0.50 GB
+and the estimate after support 0.50 GB; the factor leaves room for rigs that prune more)."""
+
+
+def early_operator_gb(patches: int, voxels: int, time_step_ns: float, kernel: str, pulse_fwhm_ns: float) -> float:
+    """Upper estimate (GB) of the sparse ``P`` and its transpose before the support pass, which costs
+    ``patches x voxels`` itself: every voxel active, each (patch, voxel) pair holding the time
+    kernel's taps (2 for ``linear``; the bins ``6 sigma`` of the pulse overlap for ``gaussian``),
+    8 bytes per entry (float32 value, int32 index), twice."""
+    if kernel == "linear":
+        taps = 2
+    else:
+        taps = int(np.floor(6.0 * pulse_fwhm_ns / 2.3548 / time_step_ns)) + 2
+    return 2.0 * patches * voxels * taps * 8 / 1e9
+
+
 def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray, crop_time: bool = True,
-            prune: float = 0.0, margin_ns: float = 0.0, pairs_per_chunk: int = 1 << 22) -> Support:
+            prune: float = 0.0, margin_ns: float = 0.0, pairs_per_chunk: int = 1 << 22,
+            progress=None) -> Support:
     """Time bins and voxels that can contribute (paper Eqs. 6 and 9 over every pair, in chunks).
 
     Pruning by ``g`` removes voxels behind the wall or seen only at grazing angles; cropping
     removes bins before the earliest and after the latest arrival, plus ``margin_ns`` and one
     bin each side (the time kernel's reach). Cropping leaves the model exact: a cropped bin
-    receives nothing from any voxel.
+    receives nothing from any voxel. ``progress(done, total)`` is called after each chunk of patches.
     """
     s = rig.settings
     x = grid.centres().reshape(-1, 3)
@@ -228,6 +247,8 @@ def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray
             t_min = min(t_min, float(path[reach].min()))
             t_max = max(t_max, float(path[reach].max()))
         g_max = np.maximum(g_max, g.max(axis=0))
+        if progress is not None:
+            progress(min(b0 + chunk, patches.count), patches.count)
     from nlospipe.grid import C_LIGHT_M_PER_NS
 
     time_ns = np.asarray(time_ns, float)

@@ -359,7 +359,26 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     if substeps > 1:
         margin += edge / C_LIGHT_M_PER_NS
     full_time_ns = np.asarray(time_ns)
-    reach = model.support(rig, patches, volume_grid(rig, edge, 1), time_ns, settings.crop_time, settings.prune, margin)
+    cubic = volume_grid(rig, edge, 1)
+    carve = settings.data_support == "on" or (settings.data_support == "auto" and correlation is None
+                                              and substeps > 1)
+    if settings.operator == "sparse" and not carve and active is None:
+        # before the support pass, whose cost is patches x voxels: refuse a hopeless grid at once
+        bound = model.early_operator_gb(patches.count, grid.size, float(np.median(np.diff(time_ns))), settings.kernel,
+                                        rig.settings.laser.pulse_fwhm_ns)
+        if bound > model.EARLY_REFUSAL_FACTOR * settings.max_memory_gb:
+            raise NlosError(f"the sparse operator would need up to {bound:.1f} GB ({patches.count} patches x "
+                            f"{grid.size} voxels), far above --max-memory {settings.max_memory_gb:g} GB; use a "
+                            f"coarser grid (--voxel-size), larger wall patches (--pixel-bin) or --operator procedural")
+    with progress.task("support of the geometry", total=patches.count) as advance:
+        last = [0]
+
+        def report(done, total):
+            advance(done - last[0])
+            last[0] = done
+
+        reach = model.support(rig, patches, cubic, time_ns, settings.crop_time, settings.prune, margin,
+                              progress=report)
     if substeps > 1 and reach.active is not None:
         reach = replace(reach, active=np.repeat(reach.active, substeps, axis=0))
     info["time_bins"] = [int(reach.bins.start), int(reach.bins.stop)]
@@ -368,8 +387,6 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     if correlation is not None:
         correlation = correlation[:, reach.bins]
     voxels = reach.active if active is None else (active if reach.active is None else active & reach.active)
-    carve = settings.data_support == "on" or (settings.data_support == "auto" and correlation is None
-                                              and substeps > 1)
     if carve:
         if correlation is not None:
             raise SettingsError("--data-support applies to transient input only (a capture's data are not "

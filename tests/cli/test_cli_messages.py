@@ -63,3 +63,23 @@ def test_settings_refusals_name_the_flag_not_the_field(tmp_path):
                                  str(tmp_path / "v.zarr"), "--tv", "-1"])
     text = " ".join(result.output.split())
     assert result.exit_code == 1 and "--tv must be non-negative" in text and "tv_weight" not in text
+
+
+def test_a_hopeless_grid_is_refused_before_the_support_pass(tmp_path):
+    """Regression (issue 11): --voxel-size 0.002 on the small rig ran 895 s before its memory refusal."""
+    import time
+    from pathlib import Path
+
+    from nlospipe.cli import app
+
+    runner = CliRunner()
+    rig = Path(__file__).resolve().parents[2] / "calib" / "rigs" / "small.toml"
+    capture, calibration = tmp_path / "c.zarr", tmp_path / "cal.zarr"
+    assert runner.invoke(app, ["simulate", "capture", "--rig", str(rig), "--frames", "2", "-o", str(capture)]).exit_code == 0
+    assert runner.invoke(app, ["simulate", "correlation", "--rig", str(rig), "-o", str(calibration)]).exit_code == 0
+    t0 = time.perf_counter()
+    result = runner.invoke(app, ["reconstruct", str(capture), "--calibration", str(calibration), "-o",
+                                 str(tmp_path / "v.zarr"), "--voxel-size", "0.002"])
+    text = " ".join(result.output.split())
+    assert result.exit_code == 1 and "far above --max-memory 8 GB" in text
+    assert time.perf_counter() - t0 < 30
