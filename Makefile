@@ -1,6 +1,7 @@
 # nlospipe: two commands on a fresh machine.
 #   make test   set up .venv, then run the test suite
 #   make demo   set up .venv, then simulate -> reconstruct -> render on the simulated rig
+#   make bench  set up .venv, then run the paper and validation benchmarks (docs/benchmarks.md)
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -22,6 +23,11 @@ test: $(STAMP)
 
 demo: $(STAMP)
 	bash scripts/demo.sh $(BIN)/nlospipe $(RUN)
+
+# the measured workloads of docs/benchmarks.md (tens of minutes; the validation one needs ../shared)
+bench: $(STAMP)
+	$(BIN)/nlospipe bench paper -o $(RUN)/bench
+	$(BIN)/nlospipe bench validation -o $(RUN)/bench
 
 clean:
 	rm -rf $(VENV) run .pytest_cache

@@ -12,7 +12,7 @@ from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, use
 @user_errors
 def prefactor(
     capture: Path = typer.Argument(..., help="capture store (PMD measurements per pixel)"),
-    calibration: Path = typer.Option(None, "--calibration", help="calibration store (from 'nlospipe calibrate')"),
+    calibration: Path = typer.Option(..., "--calibration", help="calibration store (from 'nlospipe calibrate' or 'simulate correlation')"),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
     method: str = typer.Option("tikhonov", "--method", help="tikhonov (SVD, GCV-chosen lambda; default: its "
                                                              "weighted transient reconstructs as the joint C P solve, "

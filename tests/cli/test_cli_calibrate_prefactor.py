@@ -87,7 +87,6 @@ def test_clear_errors_for_bad_input(run, tmp_path):
         (("calibrate", run / "sweep.zarr", "--rig", PAPER, "-o", tmp_path / "c.zarr"), "mismatched rig"),
         (("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", tmp_path / "c.zarr", "--model", "spline"),
          "model must be 'measured' or 'harmonic'"),
-        (("prefactor", run / "capture.zarr", "-o", tmp_path / "t.zarr"), "prefactor needs --calibration"),
         (("prefactor", run / "capture.zarr", "--calibration", tmp_path / "none.zarr", "-o", tmp_path / "t.zarr"),
          "does not exist"),
         (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr"),
@@ -105,6 +104,8 @@ def test_clear_errors_for_bad_input(run, tmp_path):
         result = invoke(*args)
         assert result.exit_code == 1, (args, result.output)
         assert message in result.text, (args, result.text)
+    result = invoke("prefactor", run / "capture.zarr", "-o", tmp_path / "t.zarr")     # --calibration is required
+    assert result.exit_code == 2 and "Missing option '--calibration'" in result.text
     invoke("simulate", "correlation", "--rig", PAPER, "-o", tmp_path / "paper.zarr")
     result = invoke("prefactor", run / "capture.zarr", "--calibration", tmp_path / "paper.zarr", "-o", tmp_path / "t.zarr")
     assert result.exit_code == 1 and "mismatched rig" in result.text
