@@ -36,6 +36,12 @@ def info(
         done = opened.array(str(progress["array"]))
         console.print(f"  [yellow]partial[/]: {int(done.sum())} of {done.size} {progress.get('axis', 'slices')} "
                       f"slices written; continue the command that wrote it with --resume")
+    from rich.markup import escape
+
+    from nlospipe.stores.store import leftovers
+
+    for other, why in leftovers(opened.path):
+        console.print(f"  [yellow]left beside it[/]: {escape(str(other))}: {escape(why)}")
     console.print(f"  id {record['id']}, written {record['created']} by nlospipe {record['package_version']}")
     if record.get("command"):
         console.print(f"  command: {record['command']}")

@@ -148,6 +148,27 @@ def agreement(volume: np.ndarray, reference: np.ndarray, grid: VoxelGrid, truth_
     return out
 
 
+GEOMETRY_KEYS = {"wall": None, "camera": None, "volume": None, "laser": ("origin", "spot")}
+"""What must agree between a volume's rig and its truth's: the wall, camera, hidden-volume box and
+the laser's position and spot (not its power or pulse, which a measurement of the same light
+transport may change: ``simulate capture --from-transient``)."""
+
+
+def check_same_scene_geometry(volume_store, truth_store) -> None:
+    """Refuse a truth recorded on another rig's geometry than the volume's input."""
+    a, b = volume_store.rig or {}, truth_store.rig or {}
+    if not a or not b:
+        return
+    for section, keys in GEOMETRY_KEYS.items():
+        sa, sb = a.get(section) or {}, b.get(section) or {}
+        if keys is not None:
+            sa, sb = {k: sa.get(k) for k in keys}, {k: sb.get(k) for k in keys}
+        if sa != sb:
+            raise NlosError(f"the truth {str(truth_store.path)!r} was recorded on another rig than the volume "
+                            f"{str(volume_store.path)!r} (their [{section}] settings differ); evaluate against the "
+                            f"store the volume was reconstructed from")
+
+
 def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float | None = None,
              against: str | Path | None = None, relative: float | None = None) -> dict:
     """Metrics of a volume store against the ``truth/`` group of a capture or transient store
@@ -156,6 +177,7 @@ def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float |
     truth_store = open_store(truth_path, ("capture", "transient"))
     if not truth_store.has("truth/depth_m"):
         raise NlosError(f"{str(truth_path)!r} holds no ground truth (only simulated stores do)")
+    check_same_scene_geometry(volume_store, truth_store)
     grid = VoxelGrid.from_dict(volume_store.metadata["grid"])
     truth = truth_for(truth_store, grid)
     threshold, relative = volume_detection(volume_store, threshold, relative)

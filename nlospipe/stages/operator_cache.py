@@ -23,12 +23,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from nlospipe.errors import NlosError
+from nlospipe.stores.store import STALE_TEMPORARY_S
 
 CACHE_ENV = "NLOSPIPE_CACHE"
 """Environment variable naming the operator cache folder."""
 
-STALE_TEMPORARY_S = 3600.0
-"""A ``.tmp-`` folder older than this (by modification time) is left from an interrupted write."""
 
 
 def user_cache_dir() -> Path:

@@ -249,6 +249,7 @@ def create_store(path: str | Path, kind: str, *, rig: dict | None, settings: dic
         raise ValueError(f"unknown store kind {kind!r}; known: {sorted(KINDS)}")
     path = check_output_path(path, overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path)
     tmp = path.with_name(f"{path.name}.tmp-{uuid.uuid4().hex[:12]}")
     writer = StoreWriter(tmp, kind, dict(extra_specs or {}))
     try:
@@ -387,6 +388,53 @@ def _first_bad_chunk(node) -> tuple[int, ...] | None:
         except Exception:
             return index
     return None
+
+
+STALE_TEMPORARY_S = 3600.0
+"""A ``.tmp-`` folder not modified for this long is left from an interrupted write (a killed
+process), not one being written now: writes touch their folder far more often."""
+
+
+def remove_stale_temporaries(path: str | Path) -> list[Path]:
+    """Remove the ``<name>.tmp-<hex>`` folders of ``path`` older than :data:`STALE_TEMPORARY_S`
+    (left by a process killed while writing this output); returns what was removed."""
+    import time
+
+    path = Path(path)
+    removed = []
+    if not path.parent.is_dir():
+        return removed
+    now = time.time()
+    for other in path.parent.glob(f"{glob_escape(path.name)}.tmp-*"):
+        try:
+            stale = other.is_dir() and now - other.stat().st_mtime > STALE_TEMPORARY_S
+        except OSError:
+            continue
+        if stale:
+            shutil.rmtree(other, ignore_errors=True)
+            removed.append(other)
+    return removed
+
+
+def leftovers(path: str | Path) -> list[tuple[Path, str]]:
+    """Folders beside the store at ``path`` that interrupted writes of it left, with what each is:
+    ``<name>.tmp-<hex>`` (a write that never finished, or one running now), ``<name>.old-<hex>``
+    (the previous store of an interrupted ``--overwrite`` swap) and ``<name>.new`` (an interrupted
+    ``capture --overwrite``, resumable)."""
+    path = Path(path)
+    found = []
+    if not path.parent.is_dir():
+        return found
+    name = glob_escape(path.name)
+    for other in sorted(path.parent.glob(f"{name}.tmp-*")):
+        state = "complete, not renamed into place" if _is_complete_store(other) else "unfinished"
+        found.append((other, f"temporary of an interrupted write ({state}); nothing reads it"))
+    for other in sorted(path.parent.glob(f"{name}{OLD_INFIX}*")):
+        found.append((other, "the previous store of an interrupted --overwrite swap"))
+    staged = path.with_name(path.name + ".new")
+    if staged.is_dir():
+        found.append((staged, "an interrupted capture --overwrite; 'capture ... --resume' continues it"))
+    return [(p, why) for p, why in found if p.is_dir()]
 
 
 def _interrupted_swap_hint(path: Path) -> str:

@@ -86,3 +86,25 @@ def test_nothing_detected_gives_no_depth_metrics_and_says_so(made, tmp_path):
         assert metrics[key] is None, key
     result = invoke("render", zero, "-o", tmp_path / "fig")
     assert result.exit_code == 0 and "nothing" in result.text.lower()
+
+
+def test_evaluate_refuses_the_truth_of_another_rig(made, tmp_path):
+    """Regression (issue 11 item 8): evaluate scored a volume against any truth of the same grid."""
+    import shutil
+
+    import zarr
+
+    from nlospipe.stores.store import RECORD_KEY
+
+    volume = tmp_path / "v.zarr"
+    assert invoke("reconstruct", made / "letters.zarr", "--calibration", made / "cal.zarr", "-o", volume,
+                  "--max-iter", "2", "--irl1-rounds", "1").exit_code == 0
+    other = tmp_path / "other.zarr"
+    shutil.copytree(made / "letters.zarr", other)
+    group = zarr.open_group(str(other), mode="r+")
+    record = dict(group.attrs[RECORD_KEY])
+    record["rig"] = record["rig"] | {"camera": record["rig"]["camera"] | {"position": [0.9, 0.0, 2.0]}}
+    group.attrs[RECORD_KEY] = record
+    result = invoke("evaluate", volume, "--truth", other)
+    assert result.exit_code == 1 and "another rig" in result.text and "[camera]" in result.text
+    assert invoke("evaluate", volume, "--truth", made / "letters.zarr").exit_code == 0

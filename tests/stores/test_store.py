@@ -430,3 +430,26 @@ def test_unreadable_chunk_is_reported_as_damage(store_path):
     chunk_files[0].write_bytes(b"\x00garbage")
     with pytest.raises(StoreError, match="damaged"):
         open_store(store_path, verify=True)
+
+
+def test_leftovers_are_named_and_stale_temporaries_removed_by_the_next_write(tmp_path):
+    """Regression (issue 11 item 7): .tmp-<hex> folders of a killed write were never mentioned or removed."""
+    import os
+    import time
+
+    from nlospipe.stores.store import leftovers
+
+    out = tmp_path / "t.zarr"
+    stale, young = tmp_path / "t.zarr.tmp-aaaaaaaaaaaa", tmp_path / "t.zarr.tmp-bbbbbbbbbbbb"
+    stale.mkdir()
+    young.mkdir()
+    old = time.time() - 7200
+    os.utime(stale, (old, old))
+    assert [p for p, _ in leftovers(out)] == [stale, young]
+    with create_store(out, "calibration", rig=None, settings={}) as w:
+        w.put("correlation", np.zeros((2, 3), np.float32))
+        w.put("frequencies_mhz", np.ones(1))
+        w.put("phases_deg", np.zeros(2))
+        w.put("time_ns", np.arange(3.0))
+    assert not stale.exists() and young.exists()      # a young one may belong to a running write
+    assert [p for p, _ in leftovers(out)] == [young]
