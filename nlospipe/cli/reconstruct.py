@@ -88,7 +88,7 @@ def reconstruct(
         raise SettingsError(f"--operator must be sparse or procedural, got {operator!r}")
     if voxel_size is not None and not (0.001 <= voxel_size <= 1.0):
         raise SettingsError("--voxel-size must be between 0.001 and 1 m")
-    if not (max_memory > 0):
+    if not (0 < max_memory < float("inf")):
         raise SettingsError(f"--max-memory must be a positive number of GB, got {max_memory}")
     if pixel_bin < 0:
         raise SettingsError("--pixel-bin must be 0 (auto) or positive")
@@ -104,14 +104,14 @@ def reconstruct(
     except ValueError as exc:
         raise SettingsError(with_flag_names(str(exc), {"max_iter": "--max-iter", "l1_weight": "--l1", "tv_weight": "--tv",
                                                        "irl1_rounds": "--irl1-rounds", "variant": "--variant"})) from exc
-    if whiten < 0:
-        raise SettingsError("--whiten must be >= 0")
+    if not 0 <= whiten < float("inf"):  # also refuses NaN
+        raise SettingsError(f"--whiten must be a finite number >= 0, got {whiten}")
     if not 0 <= prune < 1:
         raise SettingsError("--prune must be in [0, 1)")
     if not 0 <= coarse_to_fine <= 8:
         raise SettingsError("--coarse-to-fine must be 0 (auto), 1 (off) or a factor up to 8")
-    if time_blur is not None and time_blur < 0:
-        raise SettingsError("--time-blur must be >= 0 ns")
+    if time_blur is not None and not 0 <= time_blur < float("inf"):
+        raise SettingsError(f"--time-blur must be a finite number >= 0 ns, got {time_blur}")
     settings = ReconstructSettings(voxel_size_m=voxel_size, pixel_bin=pixel_bin, kernel=kernel, operator=operator,
                                    max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
                                    time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine,

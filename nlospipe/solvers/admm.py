@@ -84,9 +84,9 @@ class ADMMSettings:
         if self.variant not in ("linearized", "exact"):
             raise ValueError(f"variant must be 'linearized' or 'exact', got {self.variant!r}")
         for name in ("tv_weight", "l1_weight"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be non-negative")
-        if self.rho <= 0 or self.irl1_eps <= 0:
+            if not getattr(self, name) >= 0 or not np.isfinite(getattr(self, name)):  # NaN fails both
+                raise ValueError(f"{name} must be a finite non-negative number, got {getattr(self, name)!r}")
+        if not (self.rho > 0 and self.irl1_eps > 0):
             raise ValueError("rho and irl1_eps must be positive")
         if self.irl1_rounds < 1 or self.max_iter < 1:
             raise ValueError("irl1_rounds and max_iter must be at least 1")

@@ -62,7 +62,7 @@ def test_settings_refusals_name_the_flag_not_the_field(tmp_path):
     result = runner.invoke(app, ["reconstruct", str(capture), "--calibration", str(calibration), "-o",
                                  str(tmp_path / "v.zarr"), "--tv", "-1"])
     text = " ".join(result.output.split())
-    assert result.exit_code == 1 and "--tv must be non-negative" in text and "tv_weight" not in text
+    assert result.exit_code == 1 and "--tv must be a finite non-negative number" in text and "tv_weight" not in text
 
 
 def test_a_hopeless_grid_is_refused_before_the_support_pass(tmp_path):
