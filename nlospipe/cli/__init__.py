@@ -48,7 +48,7 @@ def _version(value: bool):
 
 
 @app.callback()
-def _root(version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+def _root(version: bool = typer.Option(False, "--version", metavar="", callback=_version, is_eager=True,
                                        help="print the version and exit")):
     """nlospipe: non-line-of-sight reconstruction pipeline."""
 

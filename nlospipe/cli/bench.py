@@ -23,7 +23,7 @@ def bench(
                                      "precond (full with --precondition); default full,prefactored,fast,fbp "
                                      "(validation: default,admm,fbp; also wall1 = default with --pixel-bin 1, pmd = the render measured by the paper rig's PMD sensor and reconstructed from C P)"),
     scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
-    scaling: bool = typer.Option(False, "--scaling", help="also time P against pixels, voxels and time bins"),
+    scaling: bool = typer.Option(False, "--scaling", metavar="", help="also time P against pixels, voxels and time bins"),
 ):
     """Run a workload and print wall time (s), peak memory (MB), operator size and accuracy per configuration."""
     from rich.table import Table

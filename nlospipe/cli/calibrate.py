@@ -23,8 +23,8 @@ def calibrate(
     time_offset: float = typer.Option(0.0, "--time-offset", help="known electronic delay offset added to every delay, ns"),
     ambient_dn: float = typer.Option(None, "--ambient-dn",
                                      help="laser-off A + B level in DN (default: the capture's laser-off reading)"),
-    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
     """Estimate C (DN per electron, measurements x time bins) from a delay sweep; write a calibration store."""
     from nlospipe.cli.display import RichProgress, console

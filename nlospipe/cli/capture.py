@@ -19,7 +19,7 @@ def capture(
                                 help=OUTPUT_HELP + "; written in place, one frequency at a time"),
     frames: int = typer.Option(10, "--frames", help="frames averaged per measurement"),
     calibration: bool = typer.Option(False, "--calibration",
-                                     help="record the calibration delay sweep of the directly lit patch "
+                                     metavar="", help="record the calibration delay sweep of the directly lit patch "
                                           "(a calibration_capture store)"),
     scene: Optional[str] = typer.Option(None, "--scene", help="sim: hidden scene the emulated camera sees (default "
                                                               "letters); usb: a label recorded with the capture"),
@@ -34,7 +34,7 @@ def capture(
     outlier_sigma: float = typer.Option(6.0, "--outlier-sigma", help="reject frames this many standard errors "
                                                                       "from the median frame (0: keep all)"),
     seed: int = typer.Option(0, "--seed", help="sim: noise seed of the emulated camera and the scene sampling"),
-    ambient: bool = typer.Option(True, "--ambient/--no-ambient", help="sim: ambient room light on or off"),
+    ambient: bool = typer.Option(True, "--ambient/--no-ambient", metavar="", help="sim: ambient room light on or off"),
     samples_per_voxel: int = typer.Option(4, "--samples-per-voxel", help="sim: surface samples per voxel edge"),
     modulation_profile: Optional[Path] = typer.Option(None, "--modulation-profile",
                                                       help="modulation unit profile (default "
@@ -47,11 +47,11 @@ def capture(
                                                   help="sim: inject a fault KIND[@AT][xCOUNT], e.g. usb-disconnect@40, "
                                                        "serial-timeout@10x5, short-frame@7, corrupt-header@7, "
                                                        "usb-absent, serial-absent (see docs/devices.md)"),
-    resume: bool = typer.Option(False, "--resume", help="continue the partial store at -o, or an interrupted "
+    resume: bool = typer.Option(False, "--resume", metavar="", help="continue the partial store at -o, or an interrupted "
                                                         "--overwrite of it (same options); starts a new capture if "
                                                         "there is none"),
     overwrite: bool = typer.Option(False, "--overwrite",
-                                   help="replace an existing store at -o: the new capture is written beside it "
+                                   metavar="", help="replace an existing store at -o: the new capture is written beside it "
                                         "(-o with '.new' appended) and replaces it only when complete"),
 ):
     """Sweep frequencies x phases (x shutters) on the devices and write each finished frequency at once.

@@ -13,8 +13,8 @@ from nlospipe.cli.common import user_errors
 @user_errors
 def info(
     store: Path = typer.Argument(..., help="store folder to summarise and validate"),
-    quick: bool = typer.Option(False, "--quick", help="skip re-reading the arrays for the checksum"),
-    as_json: bool = typer.Option(False, "--json", help="print the provenance record as JSON"),
+    quick: bool = typer.Option(False, "--quick", metavar="", help="skip re-reading the arrays for the checksum"),
+    as_json: bool = typer.Option(False, "--json", metavar="", help="print the provenance record as JSON"),
 ):
     """Print a readable summary of STORE and validate it (kind, schema, arrays, content checksum)."""
     from rich.table import Table

@@ -45,7 +45,7 @@ def import_tal(
     voxel_size: float = typer.Option(..., "--voxel-size", help=VOXEL_HELP),
     truth: Path = typer.Option(None, "--truth", help=TRUTH_HELP),
     time_step_ns: float = typer.Option(None, "--time-step-ns", help=TIME_STEP_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
     """Import a y-tal capture as a transient store: bins moved onto one total-path time axis (ns),
     the rig (wall plane, camera = sensor origin, laser, volume) recorded from the file."""
@@ -69,8 +69,8 @@ def export_tal(
     store: Path = typer.Argument(..., help="transient store to export"),
     output: Path = typer.Option(..., "-o", "--output", help="output y-tal capture file (.hdf5); refused if it "
                                 "exists, unless --overwrite"),
-    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace an existing file (only after the new one "
+    no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help="replace an existing file (only after the new one "
                                    "is complete)"),
 ):
     """Export a transient store as a y-tal capture (HDF5; delta_t and t_start in metres of optical

@@ -31,8 +31,8 @@ def prefactor(
     kaiser_beta: float = typer.Option(6.0, "--kaiser-beta", help="lin2014: Kaiser window beta"),
     geometry: str = typer.Option("auto", "--geometry",
                                  help="wall points from the calibration (auto: when it has them) or the rig"),
-    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
     """Solve h = C i for every pixel; write a transient store (electrons per frame per time bin)."""
     from nlospipe.cli.display import RichProgress, console

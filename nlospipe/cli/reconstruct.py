@@ -33,7 +33,7 @@ def reconstruct(
         None, "--cache-dir", help="folder of the operator cache (default: $NLOSPIPE_CACHE, else operators/ beside "
                                   "the input, else ~/.cache/nlospipe/operators when the input's folder is read-only; "
                                   "see 'nlospipe cache')"),
-    crop_time: bool = typer.Option(False, "--crop-time/--full-window", help="drop time bins no path reaches (exact; measured: no faster, see docs/benchmarks.md)"),
+    crop_time: bool = typer.Option(False, "--crop-time/--full-window", metavar="", help="drop time bins no path reaches (exact; measured: no faster, see docs/benchmarks.md)"),
     prune: float = typer.Option(1e-3, "--prune", help="drop voxels whose strongest g is below this fraction of the maximum"),
     coarse_to_fine: int = typer.Option(0, "--coarse-to-fine", help="N > 1: first solve with voxels N times the edge, "
                                        "then model only the fine voxels within 1.5 coarse voxels in depth of the "
@@ -53,12 +53,12 @@ def reconstruct(
     l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf "
                                     "(ADMM default 0.05; NNLS default 0, where it must be in [0, 1]: the weight on "
                                     "the column-normalised volume at which the empty volume is optimal is 1)"),
-    heightfield: bool = typer.Option(True, "--heightfield/--no-heightfield", help="the omega height-field prior"),
-    nonnegative: bool = typer.Option(True, "--nonnegative/--signed", help="constrain v >= 0"),
+    heightfield: bool = typer.Option(True, "--heightfield/--no-heightfield", metavar="", help="the omega height-field prior"),
+    nonnegative: bool = typer.Option(True, "--nonnegative/--signed", metavar="", help="constrain v >= 0"),
     rounds: int = typer.Option(3, "--irl1-rounds", help="IRL1 re-weighting rounds (paper: 3)"),
     max_iter: int = typer.Option(None, "--max-iter", help="iterations at most: ADMM per IRL1 round (default 30), "
                                  "NNLS in all (default 60)"),
-    precondition: bool = typer.Option(False, "--precondition/--no-precondition", help="solve for the column-normalised "
+    precondition: bool = typer.Option(False, "--precondition/--no-precondition", metavar="", help="solve for the column-normalised "
                                       "volume w = ||P e_j|| v / max ||P e_j|| (Jacobi preconditioning; see docs/reconstruct.md)"),
     variant: str = typer.Option("exact", "--variant", help="exact (standard ADMM v-step, default) or linearized (paper Alg. 1)"),
     solver_name: str = typer.Option("auto", "--solver", help="admm (the paper's ADMM + IRL1 and priors), nnls "
@@ -70,8 +70,8 @@ def reconstruct(
     data_support: str = typer.Option("auto", "--data-support", help="transient input: model only the voxels whose "
                                      "arrival times hold signal in the data for 90 % of the patches that see them: "
                                      "on, off, or auto (on with depth substeps above 1)"),
-    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
     """Reconstruct the hidden volume (albedo x coverage per voxel) with ADMM + IRL1 (paper Alg. 1)."""
     from dataclasses import replace
@@ -127,8 +127,8 @@ def render(
     output: Path = typer.Option(..., "-o", "--output", help="folder for the TIFF, PNG and PLY files"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
     relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
-    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help="replace existing figures in the folder"),
+    no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help="replace existing figures in the folder"),
 ):
     """Write depth (metres) and albedo maps as 32-bit TIFF and PNG, and the surface as PLY."""
     from nlospipe.cli.display import console
@@ -158,10 +158,10 @@ def evaluate(
     truth: Path = typer.Option(..., "--truth", help="simulated capture or transient store with ground truth"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
     relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
-    as_json: bool = typer.Option(False, "--json", help="print the metrics as one JSON object"),
+    as_json: bool = typer.Option(False, "--json", metavar="", help="print the metrics as one JSON object"),
     against: Path = typer.Option(None, "--against", help="another volume store on the same grid (e.g. the joint "
                                  "reconstruction): also report the median depth difference (m) where both detect"),
-    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
+    no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
 ):
     """Compare a volume with the ground truth: depth error (m), detection, edges, albedo."""
     from rich.table import Table

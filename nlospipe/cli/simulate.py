@@ -40,7 +40,7 @@ def capture(
     scene: Optional[str] = typer.Option(None, "--scene", help=SCENE_HELP + " [default: letters]"),
     frames: int = typer.Option(10, "--frames", help=FRAMES_HELP),
     seed: int = typer.Option(0, "--seed", help=SEED_HELP),
-    ambient: bool = typer.Option(True, "--ambient/--no-ambient", help=AMBIENT_HELP),
+    ambient: bool = typer.Option(True, "--ambient/--no-ambient", metavar="", help=AMBIENT_HELP),
     samples_per_voxel: Optional[int] = typer.Option(None, "--samples-per-voxel", help=SAMPLES_HELP + " [default: 4]"),
     from_transient: Optional[Path] = typer.Option(
         None, "--from-transient",
@@ -53,8 +53,8 @@ def capture(
              "default: the transient's own units when they are electrons, else 800, about the paper rig's "
              "letters scene)"),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
-    no_verify: bool = typer.Option(False, "--no-verify", help=NO_VERIFY_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
     """Simulate a noisy PMD capture (DN per pixel, frequency and phase) with ground truth."""
     from nlospipe.cli.display import RichProgress, console
@@ -83,9 +83,9 @@ def calibration(
     rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
     frames: int = typer.Option(500, "--frames", help=FRAMES_HELP),
     seed: int = typer.Option(0, "--seed", help=SEED_HELP),
-    ambient: bool = typer.Option(True, "--ambient/--no-ambient", help=AMBIENT_HELP),
+    ambient: bool = typer.Option(True, "--ambient/--no-ambient", metavar="", help=AMBIENT_HELP),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
     """Simulate the calibration capture: a delay sweep (one delay per time bin, ns) of a directly lit wall patch."""
     from nlospipe.cli.display import RichProgress, console
@@ -106,7 +106,7 @@ def transient(
     seed: int = typer.Option(0, "--seed", help=SEED_HELP),
     samples_per_voxel: int = typer.Option(4, "--samples-per-voxel", help=SAMPLES_HELP),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
     """Write the exact, noise-free transient (electrons per frame per time bin) of a scene."""
     from nlospipe.cli.display import RichProgress, console
@@ -123,7 +123,7 @@ def transient(
 def correlation(
     rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
     """Write the simulator's exact correlation matrix C (DN per electron) as a calibration store."""
     from nlospipe.cli.display import console
@@ -144,8 +144,8 @@ def target(
     views: int = typer.Option(3, "--views", help="extra images of the board tilted towards the camera"),
     noise: float = typer.Option(0.01, "--noise", help="image noise (board 0.9, dots 0.1)"),
     seed: int = typer.Option(0, "--seed", help=SEED_HELP),
-    perturb: bool = typer.Option(True, "--perturb/--exact", help="true camera = the rig's perturbed slightly, or exact"),
-    overwrite: bool = typer.Option(False, "--overwrite", help="write into a non-empty folder"),
+    perturb: bool = typer.Option(True, "--perturb/--exact", metavar="", help="true camera = the rig's perturbed slightly, or exact"),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help="write into a non-empty folder"),
 ):
     """Synthetic images of a dot-grid target on the wall (and the laser spot) for calibrate --geometry."""
     from nlospipe.cli.display import console

@@ -1,5 +1,6 @@
 """Error messages reach the user whole: bracketed words are text, not rich markup."""
 
+import pytest
 import typer
 from typer.testing import CliRunner
 
@@ -83,3 +84,14 @@ def test_a_hopeless_grid_is_refused_before_the_support_pass(tmp_path):
     text = " ".join(result.output.split())
     assert result.exit_code == 1 and "far above --max-memory 8 GB" in text
     assert time.perf_counter() - t0 < 30
+
+
+@pytest.mark.parametrize("command", [["reconstruct"], ["capture"], ["prefactor"], ["calibrate"], ["render"], ["info"],
+                                     ["simulate", "capture"], ["export", "tal"], ["cache", "clean"], ["bench"]])
+def test_flags_show_no_type_placeholder(command):
+    """Regression (issue 11 item 9): on/off flags showed a '<bool>' placeholder as if they took a value."""
+    from nlospipe.cli import app
+
+    result = CliRunner().invoke(app, [*command, "--help"], terminal_width=200)
+    lines = [line for line in result.output.splitlines() if "<bool>" in line and "--help" not in line]
+    assert result.exit_code == 0 and not lines, lines
