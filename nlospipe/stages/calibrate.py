@@ -144,6 +144,9 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
     if measurements.shape[1:] != (len(freqs), len(phases)):
         raise NlosError(f"the calibration capture's measurements have shape {measurements.shape}, expected "
                         f"(delays, {len(freqs)}, {len(phases)})")
+    if not np.any(np.nan_to_num(measurements)):
+        raise NlosError(f"the calibration capture {str(input_path)!r} is all zero: the sweep saw no modulated light "
+                        f"(check the laser, its shutter and the patch in view)")
     from nlospipe.simulator.noise import TapModel
 
     taps = TapModel.from_sensor(rig.settings.sensor)

@@ -289,3 +289,11 @@ def test_zero_signal_writes_no_time_response(stores, tmp_path):
     out = prefactor(tmp_path / "dark.zarr", tmp_path / "dark-t.zarr", stores["calib"], FAST_HEIDE)
     store = open_store(out["output"])
     assert not store.has("resolution") and not np.any(store.array("transient"))
+
+
+def test_an_all_zero_sweep_is_refused(stores, small_rig, tmp_path):
+    with copy_store(stores["sweep"], tmp_path / "zero.zarr") as group:
+        group["measurements"][...] = np.zeros(group["measurements"].shape, np.float32)
+    with pytest.raises(NlosError, match="all zero: the sweep saw no modulated light"):
+        calibrate(tmp_path / "zero.zarr", tmp_path / "c.zarr", small_rig)
+    assert not (tmp_path / "c.zarr").exists()
