@@ -25,7 +25,7 @@ app = typer.Typer(
          "Units: metres, nanoseconds, MHz, degrees; stores are zarr 3 folders.",
     no_args_is_help=True,
     pretty_exceptions_enable=False,
-    add_completion=False,
+    add_completion=True,  # --install-completion / --show-completion (bash, zsh, fish, PowerShell)
 )
 app.add_typer(_simulate.app, name="simulate")
 app.add_typer(_interchange.import_app, name="import")
@@ -48,7 +48,7 @@ def _version(value: bool):
 
 
 @app.callback()
-def _root(version: bool = typer.Option(False, "--version", metavar="", callback=_version, is_eager=True,
+def _root(version: bool = typer.Option(False, "--version", "-V", metavar="", callback=_version, is_eager=True,
                                        help="print the version and exit")):
     """nlospipe: non-line-of-sight reconstruction pipeline."""
 

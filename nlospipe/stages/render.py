@@ -11,7 +11,11 @@ Files written into the output folder:
 ``depth_expected.png``   same for the expected depth
 ``albedo.png``           albedo figure, unconfident columns grey
 ``surface.ply``          ASCII PLY: x, y, z (metres) and albedo of every confident column
+``volume.ome.zarr``      the whole volume ``v`` (z, y, x) as OME-Zarr, to scale in metres (napari)
+``volume.tif``           the same as an ImageJ hyperstack with the voxel size (Fiji)
 =======================  =================================================================
+
+The last two are :mod:`nlospipe.stages.volume_export`'s.
 
 Images are (y, x) with y up (row 0 at the top is the largest y), x to the right, as seen
 from the wall looking into the hidden volume.
@@ -29,7 +33,7 @@ from nlospipe.stages.surface import SurfaceMaps, surface_maps, volume_detection
 from nlospipe.stores.store import open_store
 
 FILES = ("depth_peak.tif", "depth_expected.tif", "albedo.tif", "confidence.tif", "depth_peak.png",
-         "depth_expected.png", "albedo.png", "surface.ply")
+         "depth_expected.png", "albedo.png", "surface.ply", "volume.ome.zarr", "volume.tif")
 
 
 def _image(map_yx: np.ndarray) -> np.ndarray:
@@ -108,4 +112,9 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     _figure(out / "albedo.png", _image(maps.albedo), confident, grid, "albedo x coverage (unitless)",
             "albedo at the strongest peak", (0.0, max(top, 1e-6)))
     write_ply(out / "surface.ply", maps, grid)
+    from nlospipe.stages.volume_export import IMAGEJ_NAME, OME_ZARR_NAME, write_imagej_tiff, write_ome_zarr
+
+    volume = store.array("volume")
+    write_ome_zarr(volume, grid, out / OME_ZARR_NAME)
+    write_imagej_tiff(volume, grid, out / IMAGEJ_NAME, info=f"volume store {volume_path} (id {store.id})")
     return [out / name for name in FILES], maps
