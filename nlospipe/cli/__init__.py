@@ -9,6 +9,7 @@ from __future__ import annotations
 import typer
 
 from nlospipe import __version__
+from nlospipe.cli import batch as _batch
 from nlospipe.cli import bench as _bench
 from nlospipe.cli import cache as _cache
 from nlospipe.cli import calibrate as _calibrate
@@ -36,6 +37,7 @@ app.command("render")(_reconstruct.render)
 app.command("evaluate")(_reconstruct.evaluate)
 app.command("info")(_info.info)
 app.command("bench")(_bench.bench)
+app.command("batch")(_batch.batch)
 app.command("capture")(_capture.capture)
 app.command("calibrate")(_calibrate.calibrate)
 app.command("prefactor")(_prefactor.prefactor)

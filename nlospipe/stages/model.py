@@ -339,6 +339,16 @@ def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Pat
                         f"use --operator procedural (matrix-free, slower) or a coarser grid (--voxel-size) "
                         f"or larger wall patches (--pixel-bin)")
     cache = None if cache_dir is None else Path(cache_dir) / f"P-{geom.geometry_hash()[:16]}.zarr"
+    if cache is None:
+        return _build(geom, None, info, progress)
+    from nlospipe.stages.operator_cache import building
+
+    with building(cache, progress):     # one builder per operator; the others wait and reuse it
+        return _build(geom, cache, info, progress)
+
+
+def _build(geom: TransportGeometry, cache: Path | None, info: dict, progress):
+    """Load ``P`` from ``cache`` if it holds this geometry's, else build it (and cache it)."""
     if cache is not None and cache.exists():
         try:
             op = _load_cached(cache, geom)
@@ -367,8 +377,8 @@ def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Pat
                 out.put("data", matrix.data)
                 out.put("indices", matrix.indices)
                 out.put("indptr", matrix.indptr.astype(np.int64))
-        except OSError as exc:  # disk full, a folder that became read-only: the operator is in memory
-            progress.note(f"note: could not cache the operator in {str(cache.parent)!r} ({exc.strerror or exc}); "
-                          f"continuing without the cache")
+        except (OSError, StoreError) as exc:  # disk full, a read-only folder: the operator is in memory
+            progress.note(f"note: could not cache the operator in {str(cache.parent)!r} "
+                          f"({getattr(exc, 'strerror', None) or exc}); continuing without the cache")
             cache = None
     return op, info | {"reused": False, "cache": str(cache) if cache else None, "nnz": int(matrix.nnz)}

@@ -19,6 +19,7 @@ from __future__ import annotations
 import os
 import shutil
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -133,3 +134,61 @@ def clean(dirs: list[Path], older_than_days: float | None = None, everything: bo
             shutil.rmtree(entry.path, ignore_errors=True)
             removed.append(entry)
     return removed
+
+
+LOCK_WAIT_S = 1800.0
+"""How long a process waits for another one building the same operator before taking over."""
+
+
+@contextmanager
+def building(cache: Path, progress=None, poll_s: float = 0.5):
+    """Hold ``<cache>.lock`` while the operator ``cache`` is looked up or built, so that two tasks
+    (``nlospipe batch``, two shells) never build the same operator: the second waits, then finds it
+    cached. The lock file holds ``host:pid``; a lock of a process no longer running on this host,
+    or older than :data:`LOCK_WAIT_S`, is stale and taken over."""
+    import socket
+
+    lock = cache.with_name(cache.name + ".lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    me = f"{socket.gethostname()}:{os.getpid()}"
+    waited = False
+    while True:
+        try:
+            handle = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            if _stale(lock):
+                lock.unlink(missing_ok=True)
+                continue
+            if not waited and progress is not None:
+                progress.note(f"waiting: another process is building the operator {str(cache)!r}")
+            waited = True
+            time.sleep(poll_s)
+            continue
+        with os.fdopen(handle, "w") as out:
+            out.write(me)
+        break
+    try:
+        yield
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _stale(lock: Path) -> bool:
+    import socket
+
+    try:
+        owner = lock.read_text().strip()
+        age = time.time() - lock.stat().st_mtime
+    except OSError:
+        return False          # gone meanwhile: try again
+    host, _, pid = owner.rpartition(":")
+    if age > LOCK_WAIT_S:
+        return True
+    if host == socket.gethostname() and pid.isdigit():
+        try:
+            os.kill(int(pid), 0)
+        except ProcessLookupError:
+            return True
+        except PermissionError:
+            return False
+    return False

@@ -95,3 +95,15 @@ def test_flags_show_no_type_placeholder(command):
     result = CliRunner().invoke(app, [*command, "--help"], terminal_width=200)
     lines = [line for line in result.output.splitlines() if "<bool>" in line and "--help" not in line]
     assert result.exit_code == 0 and not lines, lines
+
+
+def test_short_version_flag_and_shell_completion():
+    from nlospipe import __version__
+    from nlospipe.cli import app
+
+    runner = CliRunner()
+    for flag in ("-V", "--version"):
+        result = runner.invoke(app, [flag])
+        assert result.exit_code == 0 and result.output.strip() == f"nlospipe {__version__}"
+    result = runner.invoke(app, ["--show-completion", "bash"], prog_name="nlospipe")
+    assert result.exit_code == 0 and "_nlospipe_completion" in result.output and "complete" in result.output

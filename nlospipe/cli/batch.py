@@ -1,0 +1,64 @@
+"""``nlospipe batch``: run the stages over the captures of a manifest on Dask (docs/batch.md)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from nlospipe.cli.common import user_errors
+
+
+@user_errors
+def batch(
+    manifest: Path = typer.Argument(..., help="manifest (TOML): captures, stages and their settings (docs/batch.md)"),
+    scheduler: Optional[str] = typer.Option(None, "--scheduler",
+                                            help="address of a running Dask scheduler, tcp://HOST:PORT (default: "
+                                                 "a local cluster)"),
+    workers: int = typer.Option(2, "--workers", help="local cluster: worker processes (one thread each)"),
+    json_path: Optional[Path] = typer.Option(None, "--json", help="summary as JSON (default: OUTPUT_DIR/batch.json)"),
+):
+    """Run prefactor -> reconstruct -> render -> evaluate for every capture of MANIFEST, captures in parallel.
+
+    A rerun skips stages whose inputs and settings are unchanged; a failed capture does not stop the others."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.table import Table
+
+    from nlospipe.cli.display import console
+    from nlospipe.stages.batch import load_manifest, run_batch
+
+    tasks, plan = load_manifest(manifest)
+    console.print(f"batch: {len(tasks)} captures x stages {', '.join(plan['stages'])}; outputs in "
+                  f"{plan['output_dir']}, operator cache {plan['cache_dir']}")
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("{task.fields[status]}"))
+    with Progress(*columns, console=console, disable=not console.is_terminal) as bars:
+        ids = {t.name: bars.add_task(t.name, total=len(t.steps), status="queued") for t in tasks}
+
+        def report(name, result):
+            bars.update(ids[name], advance=1, status=f"{result['stage']} {result['status']}")
+            if not console.is_terminal:
+                console.print(f"{name}: {result['stage']} {result['status']} ({result['seconds']:.1f} s)"
+                              + (f": {result['message']}" if result["status"] == "failed" else ""), markup=False)
+
+        summary = run_batch(tasks, scheduler, workers, report)
+    table = Table(title=f"nlospipe batch: {len(tasks)} captures on {summary['workers']} worker(s), "
+                        f"{summary['seconds']:.1f} s")
+    for column in ("capture", *plan["stages"], "seconds", "message"):
+        table.add_column(column, overflow="fold")
+    failed = 0
+    for name, results in summary["captures"].items():
+        by_stage = {r["stage"]: r for r in results}
+        messages = [f"{r['stage']}: {r['message']}" for r in results if r["status"] in ("failed", "not run")]
+        failed += any(r["status"] == "failed" for r in results)
+        table.add_row(name, *(by_stage.get(s, {}).get("status", "-") for s in plan["stages"]),
+                      f"{sum(r['seconds'] for r in results):.1f}", "; ".join(messages))
+    console.print(table)
+    out = json_path or Path(plan["output_dir"]) / "batch.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(plan | summary, indent=1))
+    console.print(f"summary written to {out}")
+    if failed:
+        raise typer.Exit(1)

@@ -1,0 +1,105 @@
+"""``nlospipe batch`` on a local Dask cluster: a small manifest, reruns, a failing capture."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from nlospipe.cli import app
+from nlospipe.errors import NlosError, SettingsError
+from nlospipe.stages.batch import load_manifest
+
+REPO = Path(__file__).resolve().parents[2]
+RIG = REPO / "calib" / "rigs" / "small.toml"
+runner = CliRunner()
+
+
+def invoke(*args):
+    result = runner.invoke(app, [str(a) for a in args])
+    result.text = " ".join(result.output.split())
+    return result
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("batch")
+    for scene in ("letters", "mirror"):
+        assert invoke("simulate", "capture", "--rig", RIG, "--scene", scene, "--frames", "2",
+                      "-o", folder / f"{scene}.zarr").exit_code == 0
+    assert invoke("simulate", "correlation", "--rig", RIG, "-o", folder / "cal.zarr").exit_code == 0
+    return folder
+
+
+MANIFEST = """
+output_dir = "out"
+stages = ["prefactor", "reconstruct", "evaluate"]
+calibration = "cal.zarr"
+[settings.reconstruct]
+max_iter = 2
+irl1_rounds = 1
+{captures}
+"""
+
+
+def write(folder: Path, captures: str, name="m.toml") -> Path:
+    path = folder / name
+    path.write_text(MANIFEST.format(captures=captures))
+    return path
+
+
+def summary(folder: Path) -> dict:
+    return json.loads((folder / "out" / "batch.json").read_text())["captures"]
+
+
+def test_a_manifest_runs_every_capture_builds_the_operator_once_and_reruns_nothing(folder):
+    shutil.rmtree(folder / "out", ignore_errors=True)
+    manifest = write(folder, '[[captures]]\ninput = "letters.zarr"\n[[captures]]\ninput = "mirror.zarr"\n')
+    result = invoke("batch", manifest, "--workers", "2")
+    assert result.exit_code == 0, result.output
+    runs = summary(folder)
+    assert {name: [r["status"] for r in rs] for name, rs in runs.items()} == \
+        {"letters": ["done"] * 3, "mirror": ["done"] * 3}
+    assert len(list((folder / "out" / "operators").glob("P-*.zarr"))) == 1      # one geometry, one operator
+    assert json.loads((folder / "out" / "letters" / "metrics.json").read_text())["occupied_columns"] > 0
+    result = invoke("batch", manifest, "--workers", "1")
+    assert result.exit_code == 0 and all(r["status"] == "skipped" for rs in summary(folder).values() for r in rs)
+    # a changed setting reruns that stage and the ones after it, not the ones before
+    manifest.write_text(manifest.read_text().replace("max_iter = 2", "max_iter = 3"))
+    assert invoke("batch", manifest, "--workers", "1").exit_code == 0
+    assert [r["status"] for r in summary(folder)["letters"]] == ["skipped", "done", "done"]
+
+
+def test_a_failing_capture_does_not_stop_the_others(folder):
+    shutil.rmtree(folder / "out", ignore_errors=True)
+    broken = folder / "broken.zarr"
+    shutil.rmtree(broken, ignore_errors=True)
+    shutil.copytree(folder / "letters.zarr", broken)
+    (broken / "zarr.json").write_text("{")
+    manifest = write(folder, '[[captures]]\ninput = "mirror.zarr"\n[[captures]]\ninput = "broken.zarr"\n', "f.toml")
+    with pytest.raises(NlosError, match="damaged"):        # an unreadable input is found while planning
+        load_manifest(manifest)
+    (broken / "zarr.json").write_text((folder / "letters.zarr" / "zarr.json").read_text())
+    chunk = next(p for p in sorted((broken / "measurements").rglob("*")) if p.is_file() and p.name != "zarr.json")
+    chunk.write_bytes(b"garbage")
+    result = invoke("batch", manifest, "--workers", "2")
+    assert result.exit_code == 1 and "Traceback" not in result.output
+    runs = summary(folder)
+    assert [r["status"] for r in runs["mirror"]] == ["done"] * 3
+    assert [r["status"] for r in runs["broken"]] == ["failed", "not run", "not run"]
+    assert "damaged" in runs["broken"][0]["message"]
+
+
+def test_manifest_mistakes_are_refused_with_their_key(folder):
+    for text, message in (("nonsense = 1\n[[captures]]\ninput = 'letters.zarr'", "unknown key"),
+                          ("stages = ['paint']\n[[captures]]\ninput = 'letters.zarr'", "choose from"),
+                          ("[[captures]]\ninput = 'nowhere.zarr'", "does not exist"),
+                          ("calibration = 'cal.zarr'\n[[captures]]\ninput = 'letters.zarr'\n[[captures]]\ninput = 'letters.zarr'", "two captures"),
+                          ("", "names no [[captures]]")):
+        path = folder / "bad.toml"
+        path.write_text(text)
+        with pytest.raises(SettingsError, match=message.replace("[", r"\[")):
+            load_manifest(path)
