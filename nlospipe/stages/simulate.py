@@ -54,6 +54,16 @@ def _put_truth(out, rendered) -> None:
     out.put("truth/transient", rendered.transient)
 
 
+def _put_measurements(out, capture, rig: Rig) -> None:
+    """The required arrays of a ``capture`` store from a :class:`~nlospipe.simulator.rig_sim.SimulatedCapture`."""
+    out.put("measurements", capture.measurements)
+    out.put("variance", capture.variance)
+    out.put("saturated", capture.saturated)
+    out.put("valid", capture.valid)
+    out.put("frequencies_mhz", rig.settings.pmd.frequencies_mhz)
+    out.put("phases_deg", rig.settings.pmd.phases_deg)
+
+
 def write_capture(rig: Rig, settings: SceneSettings, output: str | Path, overwrite: bool = False,
                   progress=QUIET) -> Path:
     """Simulate a noisy PMD capture of a scene and write it, with ground truth, as a ``capture`` store."""
@@ -73,12 +83,7 @@ def write_capture(rig: Rig, settings: SceneSettings, output: str | Path, overwri
     }
     with create_store(output, "capture", rig=rig.to_dict(), settings=asdict(settings), metadata=metadata,
                       overwrite=overwrite) as out:
-        out.put("measurements", capture.measurements)
-        out.put("variance", capture.variance)
-        out.put("saturated", capture.saturated)
-        out.put("valid", capture.valid)
-        out.put("frequencies_mhz", rig.settings.pmd.frequencies_mhz)
-        out.put("phases_deg", rig.settings.pmd.phases_deg)
+        _put_measurements(out, capture, rig)
         _put_truth(out, rendered)
     return output
 
@@ -139,12 +144,7 @@ def write_capture_from_transient(sensor_rig: Rig, transient_path: str | Path, fr
     wall_points[rows, cols], wall_normals[rows, cols] = rendered.wall_points, rendered.wall_normals
     with create_store(output, "capture", rig=rig.to_dict(), settings=settings, inputs=[source], metadata=metadata,
                       overwrite=overwrite, extra_specs=OPTIONAL_ARRAYS["capture"]) as out:
-        out.put("measurements", capture.measurements)
-        out.put("variance", capture.variance)
-        out.put("saturated", capture.saturated)
-        out.put("valid", capture.valid)
-        out.put("frequencies_mhz", rig.settings.pmd.frequencies_mhz)
-        out.put("phases_deg", rig.settings.pmd.phases_deg)
+        _put_measurements(out, capture, rig)
         out.put("wall_points", wall_points)
         out.put("wall_normals", wall_normals)
         for name, values in truth.items():

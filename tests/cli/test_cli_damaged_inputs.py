@@ -7,21 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_runner import SMALL_RIG, invoke
 import zarr
-from typer.testing import CliRunner
 
-from nlospipe.cli import app
 from nlospipe.stores.store import open_store, set_read_verification
 
-REPO = Path(__file__).resolve().parents[2]
-RIG = REPO / "calib" / "rigs" / "small.toml"
-runner = CliRunner()
-
-
-def invoke(*args):
-    result = runner.invoke(app, [str(a) for a in args])
-    result.text = " ".join(result.output.split())
-    return result
+RIG = SMALL_RIG
 
 
 @pytest.fixture(autouse=True)

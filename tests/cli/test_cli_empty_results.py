@@ -4,24 +4,14 @@ nothing detected."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
+from cli_runner import SMALL_RIG, invoke
 
-from nlospipe.cli import app
 from nlospipe.stores.store import create_store, open_store
 
-REPO = Path(__file__).resolve().parents[2]
-RIG = REPO / "calib" / "rigs" / "small.toml"
-runner = CliRunner()
-
-
-def invoke(*args):
-    result = runner.invoke(app, [str(a) for a in args])
-    result.text = " ".join(result.output.split())
-    return result
+RIG = SMALL_RIG
 
 
 @pytest.fixture(scope="module")

@@ -3,22 +3,13 @@ simulate capture --from-transient -> simulate calibration --rig CAPTURE -> calib
 
 from __future__ import annotations
 
-from pathlib import Path
+from cli_runner import SMALL_RIG, invoke
 
-from typer.testing import CliRunner
 
-from nlospipe.cli import app
+
 from nlospipe.stores.store import open_store
 
-REPO = Path(__file__).resolve().parents[2]
-RIG = REPO / "calib" / "rigs" / "small.toml"
-runner = CliRunner()
-
-
-def invoke(*args):
-    result = runner.invoke(app, [str(a) for a in args])
-    result.text = " ".join(result.output.split())
-    return result
+RIG = SMALL_RIG
 
 
 def test_a_transient_store_goes_through_calibrate_and_the_joint_reconstruction(tmp_path):

@@ -15,23 +15,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_runner import SMALL_RIG, invoke
 import zarr
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from typer.testing import CliRunner
 
-from nlospipe.cli import app
 from nlospipe.stores.store import RECORD_KEY
 
-REPO = Path(__file__).resolve().parents[2]
-RIG = REPO / "calib" / "rigs" / "small.toml"
-runner = CliRunner()
-
-
-def invoke(*args):
-    result = runner.invoke(app, [str(a) for a in args])
-    result.text = " ".join(result.output.split())
-    return result
+RIG = SMALL_RIG
 
 
 def assert_clean(result, out: Path | None = None):

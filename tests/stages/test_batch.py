@@ -7,21 +7,12 @@ import shutil
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
+from cli_runner import SMALL_RIG, invoke
 
-from nlospipe.cli import app
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.stages.batch import load_manifest
 
-REPO = Path(__file__).resolve().parents[2]
-RIG = REPO / "calib" / "rigs" / "small.toml"
-runner = CliRunner()
-
-
-def invoke(*args):
-    result = runner.invoke(app, [str(a) for a in args])
-    result.text = " ".join(result.output.split())
-    return result
+RIG = SMALL_RIG
 
 
 @pytest.fixture(scope="module")

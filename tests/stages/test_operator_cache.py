@@ -8,22 +8,13 @@ import time
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
+from cli_runner import SMALL_RIG, invoke
 
-from nlospipe.cli import app
 from nlospipe.errors import NlosError
 from nlospipe.stages import operator_cache
 from nlospipe.stages.operator_cache import CACHE_ENV, resolve_cache_dir
 
-REPO = Path(__file__).resolve().parents[2]
-RIG = REPO / "calib" / "rigs" / "small.toml"
-runner = CliRunner()
-
-
-def invoke(*args):
-    result = runner.invoke(app, [str(a) for a in args])
-    result.text = " ".join(result.output.split())
-    return result
+RIG = SMALL_RIG
 
 
 @pytest.fixture
