@@ -5,7 +5,7 @@ shares no code or model with ours) in the paper rig's geometry, as y-tal HDF5 fi
 ground-truth depth and albedo map each (its README). For every scene this bench
 
 1. imports the file (``nlospipe import tal``, 5 cm voxels over the paper rig's box, the truth map
-   on the volume's columns), once; the import is kept for later runs;
+   on the volume's columns), afresh every run;
 2. runs each configuration on it, in a child process (own peak memory), timing model and solve:
 
    ``default``  ``reconstruct`` with every setting at its default (what a user gets);
@@ -184,8 +184,9 @@ def run_validation(out_dir: str | Path, configs=DEFAULT_CONFIGS, scenes=SCENES, 
         for scene, (capture, truth) in files.items():
             transient = out / f"transient-{scene}.zarr"
             t = time.perf_counter()
-            if not transient.exists():
-                import_tal(capture, transient, VOLUME, VOXEL_M, truth)
+            # imported afresh every run (1-2 s a scene): an import kept from an older nlospipe could
+            # lack what today's import records (its units, for one)
+            import_tal(capture, transient, VOLUME, VOXEL_M, truth, overwrite=True)
             result.import_s[scene] = time.perf_counter() - t
             pmd = prepare_pmd(transient, out) if "pmd" in configs else None
             for config in configs:
