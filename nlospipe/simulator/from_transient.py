@@ -78,6 +78,21 @@ def signal_scale(transient: np.ndarray, calibrated_units: bool, signal_electrons
     return signal_electrons / mean
 
 
+def radiometric_ratio(source_rig: Rig, rig: Rig, source_metadata: dict) -> float:
+    """Electrons under ``rig`` per electron of a calibrated transient recorded under ``source_rig``:
+    the ratio of the rigs' signal constants (laser power, wall albedo, pixel, lens, quantum
+    efficiency, integration time; :func:`nlospipe.simulator.radiometry.signal_constant`), and, when
+    the transient records the exposure it was taken at (``integration_time_ms``, a pre-factored
+    device capture), its source rig's integration time over that exposure."""
+    from nlospipe.simulator.radiometry import signal_constant
+
+    ratio = signal_constant(rig) / signal_constant(source_rig)
+    recorded = source_metadata.get("integration_time_ms")
+    if isinstance(recorded, (int, float)) and recorded > 0:
+        ratio *= source_rig.settings.sensor.integration_time_ms / float(recorded)
+    return ratio
+
+
 def rebin(values: np.ndarray, time_ns: np.ndarray, edges_ns: np.ndarray) -> np.ndarray:
     """Sum the bins of ``values`` (N, T) centred at ``time_ns`` (uniform step) into the bins with
     ``edges_ns`` (K + 1,), each source bin split over the target bins by the length it overlaps."""

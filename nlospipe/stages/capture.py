@@ -27,6 +27,7 @@ emulated bench (:mod:`nlospipe.devices.emulators`).
 from __future__ import annotations
 
 import math
+import shlex
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -42,7 +43,7 @@ from nlospipe.progress import QUIET
 from nlospipe.rig.calibration_patch import calibration_patch, sweep_delays_ns
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import volume_grid, wall_map
-from nlospipe.stores.inplace import Planned, create_in_place, reopen_in_place
+from nlospipe.stores.inplace import Planned, create_in_place, reopen_in_place, take_lock
 from nlospipe.stores.schema import ArraySpec
 from nlospipe.stores.store import jsonable, now_utc, open_store, swap_into_place
 
@@ -653,7 +654,16 @@ def write_target(output: str | Path, *, resume: bool = False, overwrite: bool = 
     ``resume`` continues such an interrupted replacement."""
     output = Path(output)
     staging = staging_path(output)
-    if resume and output_state(staging) == "partial":
+    staged = output_state(staging)
+    if staged == "complete":
+        raise OutputExistsError(
+            f"{str(staging)!r} holds a complete capture that replaced {str(output)!r} only in part (the swap was "
+            f"interrupted); keep it with: rm -rf {shlex.quote(str(output))} && mv {shlex.quote(str(staging))} "
+            f"{shlex.quote(str(output))}, or delete it; then run again")
+    if resume and staged == "partial":
+        if output_state(output) == "partial":
+            raise OutputExistsError(f"both {str(output)!r} and {str(staging)!r} are partial captures; --resume "
+                                    f"cannot tell which to continue: delete the one you do not want")
         return staging
     if overwrite and output_state(output) != "absent":
         return staging
@@ -715,6 +725,7 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
     resuming = resume and state == "partial"
     t0 = time.perf_counter()
     writer = None
+    guard = None
     outcome = "complete"
     try:
         info = devices.camera.info
@@ -723,6 +734,8 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
             raise DeviceError(f"the camera's sensor is {info.width} x {info.height} px, the rig's camera "
                               f"{cam.width_px} x {cam.height_px} px: use the rig file of this camera")
         plan = plan_capture(rig, settings, devices.unit.profile, info.subframes, info.frame_period_min_us)
+        if target != output:  # the store being replaced is held too: no other writer may be in it
+            guard = take_lock(output)
         if resuming:
             writer = reopen_in_place(target, kind, CALIBRATION_ARRAYS if settings.calibration else CAPTURE_ARRAYS)
         else:
@@ -784,6 +797,8 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
             devices.close()
             if writer is not None:
                 writer.close()
+            if guard is not None:
+                guard.unlink(missing_ok=True)
 
 
 def _end_session(writer, outcome: str, devices: Devices) -> None:

@@ -90,8 +90,12 @@ def pixel_footprint_m(rig: Rig, wall: WallMap | None = None) -> float:
     """Median distance between horizontally neighbouring pixels' wall points (of ``wall``, default the
     rig's wall map), metres."""
     points = (wall or wall_map(rig)).points
-    steps = np.linalg.norm(np.diff(points, axis=1), axis=-1)
-    return float(np.median(steps[np.isfinite(steps)]))
+    for axis in (1, 0):  # horizontal neighbours, else vertical ones (a map with every other column)
+        steps = np.linalg.norm(np.diff(points, axis=axis), axis=-1)
+        steps = steps[np.isfinite(steps) & (steps > 0)]
+        if steps.size:
+            return float(np.median(steps))
+    raise NlosError("the wall map has no two neighbouring pixels with wall points; pass --pixel-bin")
 
 
 def auto_bin(rig: Rig, voxel_size_m: float, wall: WallMap | None = None) -> int:

@@ -170,7 +170,11 @@ def building(cache: Path, progress=None, poll_s: float = 0.5):
     try:
         yield
     finally:
-        lock.unlink(missing_ok=True)
+        try:
+            if lock.read_text().strip() == me:   # a waiter that judged it stale may have taken it over
+                lock.unlink(missing_ok=True)
+        except OSError:
+            pass
 
 
 def _stale(lock: Path) -> bool:

@@ -9,7 +9,7 @@ import numpy as np
 
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.progress import QUIET
-from nlospipe.rig.config import Rig
+from nlospipe.rig.config import Rig, rig_from_dict
 from nlospipe.rig.geometry import volume_grid
 from nlospipe.simulator import rig_sim
 from nlospipe.simulator.noise import EXACT_FRAMES, TapModel
@@ -117,6 +117,9 @@ def write_capture_from_transient(sensor_rig: Rig, transient_path: str | Path, fr
         raise NlosError(f"{str(source.path)!r} has masked samples (prefactor could not recover them); their "
                         f"transients are not light and cannot be measured again")
     scale = from_transient.signal_scale(data.transient, calibrated, signal_electrons)
+    if calibrated and signal_electrons is None:
+        # electrons under the transient's own rig and exposure -> under the sensor rig's radiometry
+        scale *= from_transient.radiometric_ratio(rig_from_dict(source.rig), rig, source.metadata)
     truth = {name: source.array(f"truth/{name}") for name in ("depth_m", "albedo", "coverage", "occupancy")
              if source.has(f"truth/{name}")}
     rendered = from_transient.render_from_transient(rig, data, scale, ambient, truth)

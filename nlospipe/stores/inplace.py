@@ -77,6 +77,12 @@ def _pid_running(pid: int) -> bool:
     return True
 
 
+def take_lock(path: str | Path) -> Path:
+    """Take ``<path>.lock`` for this process (refused while another live process holds it); the
+    caller removes the returned file when done. What :func:`create_in_place` takes for its store."""
+    return _take_lock(Path(path))
+
+
 def _take_lock(path: Path) -> Path:
     lock = _lock_path(path)
     for _ in range(2):

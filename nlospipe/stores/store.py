@@ -433,7 +433,11 @@ def leftovers(path: str | Path) -> list[tuple[Path, str]]:
         found.append((other, "the previous store of an interrupted --overwrite swap"))
     staged = path.with_name(path.name + ".new")
     if staged.is_dir():
-        found.append((staged, "an interrupted capture --overwrite; 'capture ... --resume' continues it"))
+        if _is_complete_store(staged):
+            found.append((staged, "a complete capture whose swap onto this store was interrupted; move it onto "
+                                  "this store to keep it (capture says how)"))
+        else:
+            found.append((staged, "an interrupted capture --overwrite; 'capture ... --resume' continues it"))
     return [(p, why) for p, why in found if p.is_dir()]
 
 

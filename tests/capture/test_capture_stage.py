@@ -208,6 +208,43 @@ def test_an_interrupted_overwrite_keeps_the_old_store_and_resume_replaces_it(rig
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.zarr", "clean.zarr"]
 
 
+def test_overwrite_refuses_while_another_process_writes_the_store(rigs, tmp_path):
+    """Review finding: the staged --overwrite took only OUT.new.lock and could swap under a live writer."""
+    import subprocess
+
+    from nlospipe.errors import StoreError
+
+    rig = rigs["tiny"]
+    run(rig, tmp_path / "c.zarr", frames=2)
+    writer = subprocess.Popen(["sleep", "30"])
+    try:
+        (tmp_path / "c.zarr.lock").write_text(str(writer.pid))
+        with pytest.raises(StoreError, match="being written by another process"):
+            run(rig, tmp_path / "c.zarr", overwrite=True)
+    finally:
+        writer.kill()
+        writer.wait()
+    assert open_store(tmp_path / "c.zarr", verify=True).settings["frames"] == 2
+    assert not (tmp_path / "c.zarr.new").exists()
+
+
+def test_a_complete_but_unswapped_replacement_is_never_thrown_away(rigs, tmp_path):
+    """Review finding: a complete OUT.new (swap interrupted) was re-captured over by --overwrite."""
+    import shutil
+
+    from nlospipe.errors import OutputExistsError
+
+    rig = rigs["tiny"]
+    run(rig, tmp_path / "c.zarr", frames=2)
+    run(rig, tmp_path / "new.zarr")
+    shutil.copytree(tmp_path / "new.zarr", tmp_path / "c.zarr.new")
+    staged_id = open_store(tmp_path / "c.zarr.new").id
+    for flags in ({"overwrite": True}, {"resume": True}):
+        with pytest.raises(OutputExistsError, match=r"complete capture .* mv "):
+            run(rig, tmp_path / "c.zarr", **flags)
+    assert open_store(tmp_path / "c.zarr.new").id == staged_id
+
+
 def test_disk_full_during_a_capture_keeps_a_resumable_partial_store(rigs, tmp_path, monkeypatch):
     """Regression (issue 11): a full disk was a traceback; now it says the partial store is resumable."""
     import errno

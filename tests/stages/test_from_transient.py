@@ -148,3 +148,34 @@ def test_masked_or_rigless_transients_are_refused(tmp_path, small_rig, exact_tra
     with pytest.raises(NlosError, match="masked samples"):
         write_capture_from_transient(small_rig, masked, 10, 0, tmp_path / "c.zarr")
     assert not (tmp_path / "c.zarr").exists()
+
+
+def test_a_calibrated_transient_is_rescaled_to_the_sensor_rigs_radiometry(tmp_path, small_rig, exact_transient):
+    """Review finding: electrons of the transient's rig were kept under a sensor rig of other power."""
+    from nlospipe.rig.config import load_rig
+
+    text = small_rig.base_dir.joinpath("small.toml").read_text()
+    text = text.replace("optical_power_w = 0.75", "optical_power_w = 0.375").replace(
+        '"../correlation/', f'"{small_rig.base_dir.parent / "correlation"}/')
+    half = tmp_path / "half.toml"
+    half.write_text(text)
+    same = write_capture_from_transient(small_rig, exact_transient, 10, 0, tmp_path / "same.zarr")
+    dim = write_capture_from_transient(load_rig(half), exact_transient, 10, 0, tmp_path / "dim.zarr")
+    a, b = open_store(same).metadata, open_store(dim).metadata
+    assert b["mean_signal_electrons"] == pytest.approx(0.5 * a["mean_signal_electrons"], rel=1e-6)
+    assert b["signal_scale_e_per_unit"] == pytest.approx(0.5)
+
+
+def test_the_pixel_footprint_falls_back_to_vertical_neighbours_and_refuses_none(small_rig):
+    from nlospipe.rig.geometry import WallMap, wall_map
+
+    full = wall_map(small_rig)
+    points = full.points.copy()
+    points[:, 1::2] = np.nan                     # every other column has no wall point
+    vertical = model.pixel_footprint_m(small_rig, WallMap(points, full.normals, full.valid))
+    kept = full.points[:, ::2]
+    assert vertical == pytest.approx(np.median(np.linalg.norm(np.diff(kept, axis=0), axis=-1)), rel=1e-6)
+    lonely = np.full_like(full.points, np.nan)
+    lonely[0, 0] = full.points[0, 0]
+    with pytest.raises(NlosError, match="--pixel-bin"):
+        model.pixel_footprint_m(small_rig, WallMap(lonely, full.normals, full.valid))
