@@ -2,6 +2,7 @@
 #   make test   set up .venv, then run the test suite
 #   make demo   set up .venv, then simulate -> reconstruct -> render on the simulated rig
 #   make bench  set up .venv, then run the paper and validation benchmarks (docs/benchmarks.md)
+#   make repro  set up .venv, then reproduce the paper's section 6 (docs/reproductions.md); repro-quick: small rig
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
