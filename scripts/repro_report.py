@@ -6,7 +6,7 @@ Usage (``make repro`` runs it after the stages; see the Makefile and docs/reprod
 
 Reads ``<repro>/<experiment>/{capture.zarr, volume.zarr, metrics.json}`` and
 ``<repro>/validation.json``; writes ``<repro>/<experiment>/figure.png`` (ground-truth depth, depth
-of the strongest peak, albedo), ``<repro>/reproductions.md`` and, with ``--docs DIR``,
+of the strongest peak, expected depth, albedo), ``<repro>/reproductions.md`` and, with ``--docs DIR``,
 ``DIR/reproductions.md`` and small copies of the figures in ``DIR/reproductions/``.
 """
 
@@ -81,11 +81,13 @@ def figure(folder: Path, title: str, out: Path, dpi: int = 80) -> None:
               y[0] - grid.voxel_size[1] / 2, y[-1] + grid.voxel_size[1] / 2)
     peak = np.where(maps.detected, maps.peak_depth_m, np.nan)
     albedo = np.where(maps.detected, maps.albedo, np.nan)
-    fig, axes = plt.subplots(1, 3, figsize=(10.5, 3.4))
+    fig, axes = plt.subplots(1, 4, figsize=(14, 3.4))
     cmap = matplotlib.colormaps["viridis"].copy()
     cmap.set_bad("0.6")
     for ax, data, label in ((axes[0], truth["depth_m"], "ground truth depth (m)"),
-                            (axes[1], peak, "depth of the strongest peak (m)"), (axes[2], albedo, "albedo x coverage")):
+                            (axes[1], peak, "depth of the strongest peak (m)"),
+                            (axes[2], maps.expected_depth_m, "expected depth (m)"),
+                            (axes[3], albedo, "albedo x coverage")):
         limits = (float(z[0]), float(z[-1])) if "depth" in label else (None, None)
         shown = ax.imshow(np.ma.masked_invalid(data), origin="lower", extent=extent, cmap=cmap,
                           vmin=limits[0], vmax=limits[1])
