@@ -291,8 +291,10 @@ def column_norms(op, probes: int = 16, seed: int = 0) -> np.ndarray:
     """``||P e_j||`` for every voxel ``j`` (volume shape): exact for the sparse matrix,
     a Hutchinson estimate ``sqrt(mean_z z * P^T P z)`` with Rademacher probes otherwise."""
     if isinstance(op, SparseTransport):
+        from nlospipe.transport.kernels import column_square_sums
+
         m = op.matrix
-        return np.sqrt(np.bincount(m.indices, m.data.astype(np.float64) ** 2, m.shape[1])).reshape(op.ishape)
+        return np.sqrt(column_square_sums(m.indices, m.data, m.shape[1])).reshape(op.ishape)
     rng = np.random.default_rng(seed)
     total = np.zeros(op.ishape)
     for _ in range(probes):

@@ -104,6 +104,16 @@ def csr_matvec_blocks(indptr, indices, data, x, block_starts, out):  # pragma: n
         csr_matvec_rows(indptr, indices, data, x, block_starts[b], block_starts[b + 1], out)
 
 
+@njit(cache=True, nogil=True)
+def column_square_sums(indices, data, n_cols):  # pragma: no cover - compiled
+    """``sum_i data[i]^2`` per column index, float64 (the squared column norms of a CSR matrix)."""
+    out = np.zeros(n_cols)
+    for i in range(indices.size):
+        value = np.float64(data[i])
+        out[indices[i]] += value * value
+    return out
+
+
 @njit(parallel=True, cache=True, nogil=True)
 def _copy_threads(src, dst):  # pragma: no cover - compiled
     for i in prange(src.size):

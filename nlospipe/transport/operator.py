@@ -451,8 +451,11 @@ def build_sparse(geom: TransportGeometry, chunk_pixels: int | None = None,
             raise ValueError(f"P has more than {_INT32_MAX} non-zeros (int32 overflow) after {p1} of {n} "
                              f"pixels (estimate: {estimate_sparse_nnz(geom)}); use fewer pixels/voxels, a "
                              "narrower time window or ProceduralTransport")
-        # counting sort by row; stable, so columns stay increasing within each row
-        order = np.argsort(rows, kind="stable")
+        # sort by row, stable so columns stay increasing within each row; a chunk's local rows fit
+        # 16 bits in practice, where numpy's stable sort is a radix sort (linear, 0.76 s -> 0.1 s
+        # over the validation tilted scene's 27 M entries)
+        small = (p1 - p0) * T < np.iinfo(np.int16).max
+        order = np.argsort(rows.astype(np.int16) if small else rows, kind="stable")
         counts = np.bincount(rows, minlength=(p1 - p0) * T)
         datas.append(vals[order])
         indices.append(cols[order].astype(np.int32))

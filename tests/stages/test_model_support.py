@@ -45,3 +45,18 @@ def test_pruning_drops_only_weak_voxels():
     norms = model.column_norms(SparseTransport(model.transport_geometry(rig, patches, grid, time_ns)))
     # the pruned voxels are the weakly seen ones
     assert norms[~strict.active].max() < norms[strict.active].max()
+
+
+def test_column_norms_of_a_sparse_operator_are_exact():
+    """The numba column sums (model.column_norms) against scipy's, on a random CSR matrix."""
+    import numpy as np
+    import scipy.sparse as sp
+
+    from nlospipe.stages.model import column_norms
+    from nlospipe.transport.operator import SparseTransport
+
+    rng = np.random.default_rng(3)
+    matrix = sp.random(60, 24, density=0.3, format="csr", random_state=rng, dtype=np.float32)
+    op = SparseTransport(matrix, oshape=(6, 10), ishape=(2, 3, 4))
+    expected = np.sqrt(np.asarray(matrix.multiply(matrix).sum(axis=0), np.float64)).reshape(2, 3, 4)
+    np.testing.assert_allclose(column_norms(op), expected, rtol=1e-6)
