@@ -104,6 +104,79 @@ def csr_matvec_blocks(indptr, indices, data, x, block_starts, out):  # pragma: n
         csr_matvec_rows(indptr, indices, data, x, block_starts[b], block_starts[b + 1], out)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns, p, j):
+    """The two taps of the linear kernel for (pixel ``p``, active voxel ``j``): the arithmetic of
+    ``operator._chunk_taps`` one pair at a time. Returns (k0, weight of k0, weight of k0 + 1)."""
+    dot_xw = x[j, 0] * w[p, 0] + x[j, 1] * w[p, 1] + x[j, 2] * w[p, 2]
+    d_sq = max(x_sq[j] - 2.0 * dot_xw + w_sq[p], 0.0)
+    d = np.sqrt(d_sq)
+    proj = max(nw[p, 0] * x[j, 0] + nw[p, 1] * x[j, 1] + nw[p, 2] * x[j, 2] - w_dot_nw[p], 0.0)
+    amp = proj / (d_sq * d) if d_sq > 0.0 else 0.0
+    if not np.isfinite(amp):
+        amp = 0.0
+    amp *= amp_l[j]
+    f = ((d + r_l[j] + path_const[p]) * inv_c - start_ns) / step_ns
+    k0 = np.floor(f)
+    frac = f - k0
+    return int(k0), amp * (1.0 - frac), amp * frac
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def linear_csr_counts(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns,
+                      n_bins):  # pragma: no cover - compiled
+    """Entries per pixel of the linear-kernel P (taps inside 0..T-1 with a non-zero float32 weight)."""
+    n_pix, m = w.shape[0], x.shape[0]
+    counts = np.zeros(n_pix, np.int64)
+    for p in prange(n_pix):
+        c = 0
+        for j in range(m):
+            k0, a, b = _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns,
+                                    step_ns, p, j)
+            if 0 <= k0 < n_bins and np.float32(a) != 0:
+                c += 1
+            if 0 <= k0 + 1 < n_bins and np.float32(b) != 0:
+                c += 1
+        counts[p] = c
+    return counts
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def linear_csr_fill(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns, n_bins,
+                    cols, offsets, indptr, indices, data):  # pragma: no cover - compiled
+    """Fill the CSR arrays of the linear-kernel P: row ``p T + k``, columns increasing within a row
+    (voxels visited in column order, then a stable counting sort by bin within each pixel)."""
+    n_pix, m = w.shape[0], x.shape[0]
+    for p in prange(n_pix):
+        per_bin = np.zeros(n_bins + 1, np.int64)
+        for j in range(m):
+            k0, a, b = _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns,
+                                    step_ns, p, j)
+            if 0 <= k0 < n_bins and np.float32(a) != 0:
+                per_bin[k0 + 1] += 1
+            if 0 <= k0 + 1 < n_bins and np.float32(b) != 0:
+                per_bin[k0 + 2] += 1
+        for k in range(n_bins):
+            per_bin[k + 1] += per_bin[k]
+        base = offsets[p]
+        for k in range(n_bins):
+            indptr[p * n_bins + k + 1] = base + per_bin[k + 1]
+        cursor = per_bin[:n_bins].copy()
+        for j in range(m):
+            k0, a, b = _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns,
+                                    step_ns, p, j)
+            if 0 <= k0 < n_bins and np.float32(a) != 0:
+                i = base + cursor[k0]
+                indices[i] = cols[j]
+                data[i] = np.float32(a)
+                cursor[k0] += 1
+            if 0 <= k0 + 1 < n_bins and np.float32(b) != 0:
+                i = base + cursor[k0 + 1]
+                indices[i] = cols[j]
+                data[i] = np.float32(b)
+                cursor[k0 + 1] += 1
+
+
 @njit(cache=True, nogil=True)
 def column_square_sums(indices, data, n_cols):  # pragma: no cover - compiled
     """``sum_i data[i]^2`` per column index, float64 (the squared column norms of a CSR matrix)."""

@@ -439,6 +439,8 @@ def build_sparse(geom: TransportGeometry, chunk_pixels: int | None = None,
         raise ValueError(f"P of shape ({n_rows}, {n_cols}) does not fit int32 indices; use fewer "
                          "pixels/bins/voxels or ProceduralTransport")
     pre = _Precomputed(geom)
+    if geom.kernel == "linear" and chunk_pixels is None:
+        return _build_linear_csr(pre, n_rows, n_cols, progress)
     chunk_pixels = _default_chunk(pre, chunk_pixels)
     T = geom.n_bins
     datas, indices, indptrs = [], [], [np.zeros(1, dtype=np.int64)]
@@ -466,6 +468,33 @@ def build_sparse(geom: TransportGeometry, chunk_pixels: int | None = None,
     idx = np.concatenate(indices) if indices else np.zeros(0, np.int32)
     indptr = np.concatenate(indptrs).astype(np.int32)
     mat = sp.csr_matrix((data, idx, indptr), shape=(n_rows, n_cols), copy=False)
+    mat.has_sorted_indices = True
+    return mat
+
+
+def _build_linear_csr(pre: _Precomputed, n_rows: int, n_cols: int, progress) -> sp.csr_matrix:
+    """The linear-kernel ``P`` built by compiled loops (:func:`nlospipe.transport.kernels.linear_csr_fill`):
+    the same entries as the chunked numpy path (``chunk_pixels`` given), counted, then written in
+    place, in parallel over pixels, with no temporary per-chunk arrays."""
+    from nlospipe.transport.kernels import linear_csr_counts, linear_csr_fill
+
+    geom = pre.geom
+    args = (pre.x, pre.x_sq, pre.r_l, pre.amp_l, np.ascontiguousarray(pre.w, np.float64), pre.w_sq,
+            np.ascontiguousarray(pre.nw, np.float64), pre.w_dot_nw, np.asarray(pre.path_const, np.float64),
+            1.0 / geom.c_light, float(geom.bins.start_ns), float(geom.bins.step_ns), int(geom.n_bins))
+    counts = linear_csr_counts(*args)
+    nnz = int(counts.sum())
+    if nnz > _INT32_MAX:
+        raise ValueError(f"P has {nnz} non-zeros (int32 overflow); use fewer pixels/voxels, a narrower time "
+                         "window or ProceduralTransport")
+    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+    indptr = np.zeros(n_rows + 1, np.int64)
+    indices = np.empty(nnz, np.int32)
+    data = np.empty(nnz, np.float32)
+    linear_csr_fill(*args, pre.cols.astype(np.int64), offsets, indptr, indices, data)
+    if progress is not None:
+        progress(geom.n_pixels, geom.n_pixels)
+    mat = sp.csr_matrix((data, indices, indptr.astype(np.int32)), shape=(n_rows, n_cols), copy=False)
     mat.has_sorted_indices = True
     return mat
 

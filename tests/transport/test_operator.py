@@ -550,3 +550,14 @@ def test_time_bins_validation(args):
 def test_brute_force_rejects_wrong_shape():
     with pytest.raises(ValueError, match="shape"):
         brute_force_transient(make_geom(), np.zeros((3, 3, 4)))
+
+
+@pytest.mark.parametrize("window", sorted(WINDOWS))
+def test_compiled_linear_build_equals_the_chunked_one(window):
+    """build_sparse's compiled path for the linear kernel (no chunk_pixels) gives the chunked numpy
+    path's matrix: the same rows and columns, values to float32 rounding."""
+    geom = make_geom("linear", bins=WINDOWS[window], wall_points=_wall_points(5, 4))
+    compiled, chunked = build_sparse(geom), build_sparse(geom, chunk_pixels=3)
+    np.testing.assert_array_equal(compiled.indptr, chunked.indptr)
+    np.testing.assert_array_equal(compiled.indices, chunked.indices)
+    np.testing.assert_allclose(compiled.data, chunked.data, rtol=2e-6, atol=0)
