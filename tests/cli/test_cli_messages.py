@@ -45,17 +45,24 @@ def test_a_pixel_bin_larger_than_half_the_image_is_refused():
     assert model.wall_patches(rig, pixel_index, points, normals, 7).count > 1
 
 
-def test_settings_refusals_name_the_flag_not_the_field(tmp_path):
-    """Regression (issue 11): prefactor --iterations 0 was a traceback; reconstruct --tv -1 said tv_weight."""
-    from pathlib import Path
+@pytest.fixture(scope="module")
+def small_capture(tmp_path_factory):
+    """A 2-frame capture of the small rig and its exact correlation matrix."""
+    from cli_runner import SMALL_RIG, invoke
 
+    folder = tmp_path_factory.mktemp("messages")
+    capture, calibration = folder / "c.zarr", folder / "cal.zarr"
+    assert invoke("simulate", "capture", "--rig", SMALL_RIG, "--frames", "2", "-o", capture).exit_code == 0
+    assert invoke("simulate", "correlation", "--rig", SMALL_RIG, "-o", calibration).exit_code == 0
+    return capture, calibration
+
+
+def test_settings_refusals_name_the_flag_not_the_field(tmp_path, small_capture):
+    """Regression (issue 11): prefactor --iterations 0 was a traceback; reconstruct --tv -1 said tv_weight."""
     from nlospipe.cli import app
 
     runner = CliRunner()
-    rig = Path(__file__).resolve().parents[2] / "calib" / "rigs" / "small.toml"
-    capture, calibration = tmp_path / "c.zarr", tmp_path / "cal.zarr"
-    assert runner.invoke(app, ["simulate", "capture", "--rig", str(rig), "--frames", "2", "-o", str(capture)]).exit_code == 0
-    assert runner.invoke(app, ["simulate", "correlation", "--rig", str(rig), "-o", str(calibration)]).exit_code == 0
+    capture, calibration = small_capture
     result = runner.invoke(app, ["prefactor", str(capture), "--calibration", str(calibration), "-o",
                                  str(tmp_path / "t.zarr"), "--method", "heide2013", "--iterations", "0"])
     text = " ".join(result.output.split())
@@ -66,18 +73,14 @@ def test_settings_refusals_name_the_flag_not_the_field(tmp_path):
     assert result.exit_code == 1 and "--tv must be a finite non-negative number" in text and "tv_weight" not in text
 
 
-def test_a_hopeless_grid_is_refused_before_the_support_pass(tmp_path):
+def test_a_hopeless_grid_is_refused_before_the_support_pass(tmp_path, small_capture):
     """Regression (issue 11): --voxel-size 0.002 on the small rig ran 895 s before its memory refusal."""
     import time
-    from pathlib import Path
 
     from nlospipe.cli import app
 
     runner = CliRunner()
-    rig = Path(__file__).resolve().parents[2] / "calib" / "rigs" / "small.toml"
-    capture, calibration = tmp_path / "c.zarr", tmp_path / "cal.zarr"
-    assert runner.invoke(app, ["simulate", "capture", "--rig", str(rig), "--frames", "2", "-o", str(capture)]).exit_code == 0
-    assert runner.invoke(app, ["simulate", "correlation", "--rig", str(rig), "-o", str(calibration)]).exit_code == 0
+    capture, calibration = small_capture
     t0 = time.perf_counter()
     result = runner.invoke(app, ["reconstruct", str(capture), "--calibration", str(calibration), "-o",
                                  str(tmp_path / "v.zarr"), "--voxel-size", "0.002"])
