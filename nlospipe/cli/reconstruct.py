@@ -70,6 +70,11 @@ def reconstruct(
     data_support: str = typer.Option("auto", "--data-support", help="transient input: model only the voxels whose "
                                      "arrival times hold signal in the data for 90 % of the patches that see them: "
                                      "on, off, or auto (on with depth substeps above 1)"),
+    noise_model: str = typer.Option("auto", "--noise-model", help="transient input: weigh each time bin by its "
+                                    "noise: poisson (variance proportional to the signal, as for photon or path "
+                                    "counts; the data's own smoothed signal sets it, whatever its units), uniform, "
+                                    "or auto (poisson for time-resolved transients: time model none and depth "
+                                    "substeps above 1; uniform otherwise; docs/reconstruct.md)"),
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
@@ -116,7 +121,7 @@ def reconstruct(
                                    max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
                                    time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine,
                                    depth_substeps=depth_substeps, solver=solver_name, data_support=data_support,
-                                   cache_dir=str(cache_dir) if cache_dir is not None else None)
+                                   noise_model=noise_model, cache_dir=str(cache_dir) if cache_dir is not None else None)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress(), nnls)
     console.print(f"wrote volume store {path}")
 

@@ -287,14 +287,24 @@ def transport_geometry(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns:
         pulse_fwhm_ns=s.laser.pulse_fwhm_ns if kernel == "gaussian" else None, scale=signal_constant(rig))
 
 
-def column_norms(op, probes: int = 16, seed: int = 0) -> np.ndarray:
-    """``||P e_j||`` for every voxel ``j`` (volume shape): exact for the sparse matrix,
-    a Hutchinson estimate ``sqrt(mean_z z * P^T P z)`` with Rademacher probes otherwise."""
+def column_norms(op, probes: int = 16, seed: int = 0, row_weights: np.ndarray | None = None) -> np.ndarray:
+    """``||W P e_j||`` for every voxel ``j`` (volume shape), ``W = diag(row_weights)`` (the output's
+    shape; None: the identity): exact for the sparse matrix, a Hutchinson estimate
+    ``sqrt(mean_z z * P^T W^2 P z)`` with Rademacher probes otherwise."""
     if isinstance(op, SparseTransport):
-        from nlospipe.transport.kernels import column_square_sums
+        from nlospipe.transport.kernels import column_square_sums, weighted_column_square_sums
 
         m = op.matrix
-        return np.sqrt(column_square_sums(m.indices, m.data, m.shape[1])).reshape(op.ishape)
+        if row_weights is None:
+            squares = column_square_sums(m.indices, m.data, m.shape[1])
+        else:
+            weights = np.ascontiguousarray(np.broadcast_to(row_weights, op.oshape), np.float32).ravel()
+            squares = weighted_column_square_sums(m.indptr, m.indices, m.data, weights, m.shape[1])
+        return np.sqrt(squares).reshape(op.ishape)
+    if row_weights is not None:
+        from nlospipe.solvers.linop import Compose, Multiply
+
+        op = Compose([Multiply(op.oshape, row_weights), op])
     rng = np.random.default_rng(seed)
     total = np.zeros(op.ishape)
     for _ in range(probes):

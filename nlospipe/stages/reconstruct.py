@@ -21,9 +21,9 @@ from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig, rig_from_dict
 from nlospipe.rig.geometry import MAX_DEPTH_SUBSTEPS, auto_depth_substeps, laser_spot_normal, volume_grid
 from nlospipe.solvers.admm import ADMMSettings, solve_irl1
-from nlospipe.solvers.linop import Compose, Linop
+from nlospipe.solvers.linop import Compose, Linop, Multiply
 from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
-from nlospipe.stages import data_support, model, operator_cache, refine
+from nlospipe.stages import data_support, model, noise_weights, operator_cache, refine
 from nlospipe.stages.refine import Refinement
 from nlospipe.stores.store import Store, check_output_path, create_store, open_store
 
@@ -56,7 +56,10 @@ class ReconstructSettings:
     otherwise (:func:`choose_solver`; docs/reconstruct.md says which measurements chose it);
     ``data_support`` models only the voxels whose arrivals the transient holds signal for
     (:mod:`nlospipe.stages.data_support`): ``on``, ``off`` or ``auto`` (on for transient input
-    with depth substeps above 1)."""
+    with depth substeps above 1); ``noise_model`` weighs the transient's samples by their noise
+    (:mod:`nlospipe.stages.noise_weights`): ``poisson`` (variance proportional to the signal, as for
+    photon or path counts), ``uniform``, or ``auto`` (poisson for time-resolved transients: time
+    model ``none`` and depth substeps above 1; uniform otherwise)."""
 
     voxel_size_m: float | None = None
     pixel_bin: int = 0
@@ -72,9 +75,13 @@ class ReconstructSettings:
     depth_substeps: int = 0
     solver: str = "auto"
     data_support: str = "auto"
+    noise_model: str = "auto"
     cache_dir: str | None = None
 
     def __post_init__(self):
+        if self.noise_model not in noise_weights.NOISE_MODELS:
+            raise SettingsError(f"noise model must be one of {', '.join(noise_weights.NOISE_MODELS)}, "
+                                f"got {self.noise_model!r}")
         if self.data_support not in ("auto", "on", "off"):
             raise SettingsError(f"data support must be auto, on or off, got {self.data_support!r}")
         if self.solver not in SOLVERS:
@@ -419,6 +426,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     # an empty patch (all pixels masked) gets zero weight: zero its data and its rows
     weights = (counts > 0).astype(np.float32)
     data_op: Linop = p_op
+    row_weights = None
     if correlation is None:
         time_model = transient_time_model(source, settings, rig, time_ns, reach.bins)
         info["time_model"] = time_model.name
@@ -428,9 +436,21 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             data_op = Compose([CorrelationLinop(time_model.after_p, patches.count), p_op])
         data = data[:, reach.bins] if time_model.on_data is None else data @ time_model.on_data.T
         info["time_model_rank"] = int(data.shape[1])
+        noise = noise_weights.resolve_noise_model(settings.noise_model, time_model.name, True, substeps)
+        if noise == "poisson":
+            if time_model.on_data is not None:
+                raise SettingsError(f"--noise-model poisson weighs time bins; the time model {time_model.name!r} "
+                                    f"fits a transform of them (use --noise-model uniform, or --time-model none)")
+            row_weights = noise_weights.poisson_weights(data)
+            data_op = Compose([Multiply(data_op.oshape, row_weights), data_op])
+            data = data * row_weights
+        info["noise_model"] = noise
     elif settings.time_model != "auto":
         raise SettingsError(f"--time-model {settings.time_model} applies to transient input only; "
                             f"{str(input_path)!r} is a capture (its model is C P)")
+    elif settings.noise_model == "poisson":
+        raise SettingsError(f"--noise-model poisson applies to transient input only; {str(input_path)!r} is a "
+                            f"capture (its noise model is the whitened C, --whiten)")
     if correlation is not None:
         if settings.whiten > 0:
             correlation, w = whitening(correlation, settings.whiten)
@@ -438,11 +458,12 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             info["whitened_rank"] = int(correlation.shape[0])
         data_op = Compose([CorrelationLinop(correlation, patches.count), p_op])
     if not weights.all():
-        from nlospipe.solvers.linop import Multiply
-
         data_op = Compose([Multiply(data_op.oshape, weights[:, None] * np.ones(data_op.oshape, np.float32)), data_op])
         data = data * weights[:, None]
-    return Problem(rig, grid, data_op, data.astype(np.float32), patches, inputs, info, model.column_norms(p_op))
+    # the solvers' column normalisation and L1 weights follow the weighted data term (with a time
+    # blur between W and P, the norms of W P stand in for those of W B P)
+    return Problem(rig, grid, data_op, data.astype(np.float32), patches, inputs, info,
+                   model.column_norms(p_op, row_weights=row_weights))
 
 
 @dataclass

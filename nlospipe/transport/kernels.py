@@ -187,6 +187,19 @@ def column_square_sums(indices, data, n_cols):  # pragma: no cover - compiled
     return out
 
 
+@njit(cache=True, nogil=True)
+def weighted_column_square_sums(indptr, indices, data, row_weights, n_cols):  # pragma: no cover - compiled
+    """``sum_i (w_r(i) data[i])^2`` per column index, float64: the squared column norms of
+    ``diag(w) A`` for a CSR matrix ``A`` and row weights ``w`` (one per row)."""
+    out = np.zeros(n_cols)
+    for row in range(indptr.size - 1):
+        weight = np.float64(row_weights[row])
+        for i in range(indptr[row], indptr[row + 1]):
+            value = weight * np.float64(data[i])
+            out[indices[i]] += value * value
+    return out
+
+
 @njit(parallel=True, cache=True, nogil=True)
 def _copy_threads(src, dst):  # pragma: no cover - compiled
     for i in prange(src.size):

@@ -22,8 +22,8 @@ from nlospipe.stores.store import create_store, open_store
 pytestmark = pytest.mark.skipif(not (DEFAULT_DIR / "letters.hdf5").exists(),
                                 reason=f"validation set not found at {DEFAULT_DIR} (it lives in ../shared)")
 
-# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.94 / 0.12 and 0.87 / 0.10
-FLOORS = {"letters": (0.90, 0.15), "boards": (0.83, 0.13)}
+# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.94 / 0.118 and 0.87 / 0.075
+FLOORS = {"letters": (0.90, 0.15), "boards": (0.83, 0.10)}
 
 
 @pytest.fixture(scope="module")
@@ -107,3 +107,29 @@ def test_the_data_support_keeps_the_true_surfaces(imported):
     near = [support[np.abs(z - truth["depth_m"][iy, ix]) <= 0.02, iy, ix].any() for iy, ix in occupied]
     assert np.mean(near) == 1.0
     assert full.info["data_support_voxels"] < 0.1 * full.grid.size
+
+
+def test_noise_weights_hold_back_phantoms_on_the_tilted_board(tmp_path):
+    """The default noise model (poisson weights) against uniform weights on the same data: the data
+    term is the uniform one times the weights, and the phantom columns on the tilted board fall
+    (measured 0.29 -> 0.135 at recall 0.60 -> 0.65, docs/reconstruct.md)."""
+    from nlospipe.stages.noise_weights import poisson_weights
+
+    path = tmp_path / "tilted.zarr"
+    import_tal(DEFAULT_DIR / "tilted.hdf5", path, VOLUME, VOXEL_M, DEFAULT_DIR / "tilted.truth.npz")
+    truth = None
+    scores = {}
+    for noise in ("uniform", "auto"):
+        problem = load_problem(path, None, ReconstructSettings(noise_model=noise))
+        scores[noise] = problem
+    assert scores["auto"].info["noise_model"] == "poisson" and scores["uniform"].info["noise_model"] == "uniform"
+    np.testing.assert_allclose(scores["auto"].data, scores["uniform"].data * poisson_weights(scores["uniform"].data),
+                               rtol=1e-5, atol=1e-7 * float(np.abs(scores["auto"].data).max()))
+    rates = {}
+    for noise, problem in scores.items():
+        volume = solve_nnls(problem.data_op, problem.data, problem.column_norms).volume
+        truth = truth if truth is not None else truth_for(open_store(path), problem.grid)
+        m = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"])
+        rates[noise] = (m["recall_10cm"], m["false_positive_rate"])
+    assert rates["auto"][1] <= 0.18 and rates["auto"][1] < rates["uniform"][1] - 0.08
+    assert rates["auto"][0] >= rates["uniform"][0] - 0.02
