@@ -13,7 +13,8 @@ term ``theta ||w||_1`` penalises each voxel's contribution to the data, not its 
 data sees (zero columns) stay zero.
 
 FISTA (Beck and Teboulle 2009) with step ``1 / L``, ``L = ||A D^{-1} R||^2`` from the power method
-(with a 2 % margin, the power method's estimate being a lower bound), and adaptive restart
+(with a 2 % margin, the power method's estimate being a lower bound; started on the support,
+since ``A >= 0``), and adaptive restart
 (O'Donoghue and Candes 2015: the momentum is reset when the step goes against the gradient), so
 the iteration is monotone in practice. Stops when ``||w_k - w_{k-1}|| <= tol ||w_k||`` or after
 ``max_iter`` iterations.
@@ -61,7 +62,7 @@ class NNLSSettings:
 
 
 def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
-               settings: NNLSSettings = NNLSSettings(), callback=None, rng_seed: int = 0) -> ADMMResult:
+               settings: NNLSSettings = NNLSSettings(), callback=None) -> ADMMResult:
     """The module's problem; returns the volume ``v`` (units of ``A``) and an iteration record per
     iteration: ``objective`` = ``0.5 ||A y - b||^2`` on the normalised data and ``primal_residual`` =
     ``||A y - b|| / ||b||`` at the point the gradient was taken (the extrapolated ``y``: no extra
@@ -85,7 +86,9 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
     normalised = Compose([data_op, Multiply(shape, to_v)])  # w -> A (to_v * w)
     forward, adjoint = normalised.forward, normalised.adjoint
 
-    lipschitz = 1.02 * operator_norm_squared(normalised, iterations=30, tol=1e-4, rng=rng_seed)
+    # A >= 0 here (P, row weights, column scales): start the power method on the support, near the
+    # Perron vector
+    lipschitz = 1.02 * operator_norm_squared(normalised, iterations=30, tol=1e-4, start=support.astype(np.float32))
     result.operator_norm = float(np.sqrt(lipschitz))
     result.data_scale = scale
     step = np.float32(1.0 / lipschitz)

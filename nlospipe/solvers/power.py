@@ -12,6 +12,7 @@ def operator_norm_squared(
     iterations: int = 100,
     tol: float = 1e-5,
     rng: np.random.Generator | int | None = None,
+    start: np.ndarray | None = None,
 ) -> float:
     r"""Estimate ``||A||_2^2 = lambda_max(A^H A)`` by the power method on ``A.N``.
 
@@ -38,6 +39,11 @@ def operator_norm_squared(
         Relative change of the estimate at which to stop.
     rng
         Generator or seed for the random start.
+    start
+        A start vector (``op.ishape``) instead of the random one. For an operator with
+        non-negative entries (``P``, its weighted and column-normalised forms) the top singular
+        vector is non-negative (Perron-Frobenius), and a positive start lies close to it: on the
+        validation renders the estimate settled in 5-7 steps against 7-13 from a random start.
 
     Returns
     -------
@@ -46,8 +52,12 @@ def operator_norm_squared(
     """
     if iterations < 1:
         raise ValueError("operator_norm_squared: iterations must be >= 1")
-    rng = np.random.default_rng(rng)
-    x = rng.standard_normal(op.ishape).astype(op.dtype)
+    if start is None:
+        x = np.random.default_rng(rng).standard_normal(op.ishape).astype(op.dtype)
+    else:
+        x = np.array(np.broadcast_to(start, op.ishape), dtype=op.dtype)
+        if not np.any(x):
+            raise ValueError("operator_norm_squared: the start vector is zero")
     x /= np.linalg.norm(x)
     estimate = 0.0
     for k in range(iterations):

@@ -29,7 +29,7 @@ import math
 import numpy as np
 
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.stages.model import wall_legs
+from nlospipe.transport.support_kernels import data_votes
 
 NEED_FRACTION = 0.9
 """Fraction of a voxel's patches whose data must hold signal at its arrival time."""
@@ -64,7 +64,7 @@ def tolerance_bins(depth_step_m: float, time_step_ns: float) -> int:
 def data_support(data: np.ndarray, time_ns: np.ndarray, patch_points: np.ndarray, patch_normals: np.ndarray,
                  grid: VoxelGrid, laser_origin, laser_spot, laser_normal, camera_position,
                  level: float, tolerance: int, need: float = NEED_FRACTION,
-                 candidates: np.ndarray | None = None, pairs_per_chunk: int = 1 << 22) -> np.ndarray:
+                 candidates: np.ndarray | None = None) -> np.ndarray:
     """Boolean mask (grid shape) of the voxels the data allow (module docstring).
 
     ``data`` (B, T) the patches' transients on the bins ``time_ns`` (evenly spaced, ns);
@@ -80,28 +80,16 @@ def data_support(data: np.ndarray, time_ns: np.ndarray, patch_points: np.ndarray
     lo = np.clip(np.arange(n_bins) - tolerance, 0, n_bins)
     hi = np.clip(np.arange(n_bins) + tolerance + 1, 0, n_bins)
     near_signal = (cumulative[:, hi] - cumulative[:, lo]) > 0  # (B, T)
-    flat_near = near_signal.ravel()
     centres = grid.centres().reshape(-1, 3)
     index = np.arange(len(centres)) if candidates is None else np.flatnonzero(np.asarray(candidates).ravel())
     x = centres[index]
     spot, origin, camera = (np.asarray(v, np.float64) for v in (laser_spot, laser_origin, camera_position))
     to_spot = x - spot
     d1 = np.linalg.norm(to_spot, axis=1)
-    seen_by_spot = (to_spot @ np.asarray(laser_normal, np.float64)) > 0
+    lit = (to_spot @ np.asarray(laser_normal, np.float64)) > 0
     fixed = np.linalg.norm(origin - spot) + np.linalg.norm(patch_points - camera, axis=1)  # (B,)
-    hits = np.zeros(len(x), np.int64)
-    seen = np.zeros(len(x), np.int64)
-    chunk = max(1, pairs_per_chunk // max(1, len(x)))
-    x_sq = np.einsum("ij,ij->i", x, x)
-    for b0 in range(0, n_patches, chunk):
-        w = patch_points[b0:b0 + chunk]
-        d2, projection = wall_legs(x, x_sq, w, patch_normals[b0:b0 + chunk])
-        visible = (projection > 0) & seen_by_spot[None, :]
-        k = np.rint(((fixed[b0:b0 + chunk, None] + d1[None, :] + d2) / C_LIGHT_M_PER_NS - time_ns[0]) / step)
-        inside = visible & (k >= 0) & (k < n_bins)
-        rows = np.arange(b0, b0 + len(w))[:, None] * n_bins + np.clip(k, 0, n_bins - 1).astype(np.int64)
-        hits += (inside & flat_near[rows]).sum(axis=0)
-        seen += visible.sum(axis=0)
+    hits, seen = data_votes(x, d1, lit, patch_points, patch_normals, fixed, C_LIGHT_M_PER_NS, time_ns[0], step,
+                            near_signal)
     keep = (seen > 0) & (hits >= need * seen)
     mask = np.zeros(grid.size, bool)
     mask[index[keep]] = True

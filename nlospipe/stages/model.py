@@ -36,6 +36,7 @@ from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import WallMap, laser_spot_normal, valid_pixel_mask, wall_map
 from nlospipe.simulator.radiometry import signal_constant, vignetting
+from nlospipe.transport.support_kernels import geometry_reach
 from nlospipe.transport.operator import (ProceduralTransport, SparseTransport, TimeBins, TransportGeometry,
                                          build_sparse, estimate_sparse_bytes)
 
@@ -188,18 +189,6 @@ class Support:
         return (time_ns < self.first_ns - step - margin_ns) | (time_ns > self.last_ns + step + margin_ns)
 
 
-def wall_legs(x: np.ndarray, x_sq: np.ndarray, w: np.ndarray, n_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``|x - w|`` and ``(x - w) . n_w`` for every (patch, point) pair, each (len(w), len(x)).
-
-    ``x`` (M, 3) points with ``x_sq = |x|^2``; ``w``, ``n_w`` (B, 3) patch points and normals. Uses
-    ``|x - w|^2 = |x|^2 - 2 x.w + |w|^2`` by matrix products (float64), several times faster than
-    forming the (B, M, 3) differences."""
-    d_sq = x_sq[None, :] - 2.0 * (w @ x.T) + np.einsum("ij,ij->i", w, w)[:, None]
-    distance = np.sqrt(np.maximum(d_sq, 0.0))
-    projection = (n_w @ x.T) - np.einsum("ij,ij->i", w, n_w)[:, None]
-    return distance, projection
-
-
 EARLY_REFUSAL_FACTOR = 2.0
 """The early estimate (:func:`early_operator_gb`) refuses only above this many times ``--max-memory``:
 pruning and cropping may remove part of the bound (on the paper rig at 5 cm the bound was 0.50 GB
@@ -236,23 +225,15 @@ def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray
     d1 = np.linalg.norm(to_spot, axis=1)
     cos_l = np.maximum(to_spot @ n_l / d1, 0.0)
     fixed = np.linalg.norm(origin - spot) + np.linalg.norm(patches.points - camera, axis=1)  # (B,)
-    t_min, t_max = np.inf, -np.inf
     g_max = np.zeros(len(x))
+    path_min, path_max = np.full(len(x), np.inf), np.full(len(x), -np.inf)
     chunk = max(1, pairs_per_chunk // len(x))
-    x_sq = np.einsum("ij,ij->i", x, x)
-    for b0 in range(0, patches.count, chunk):
-        d2, projection = wall_legs(x, x_sq, patches.points[b0:b0 + chunk], patches.normals[b0:b0 + chunk])
-        path = fixed[b0:b0 + chunk, None] + d1[None, :] + d2
-        with np.errstate(divide="ignore", invalid="ignore"):
-            g = cos_l[None, :] * np.maximum(projection, 0.0) / (d1[None, :] ** 2 * d2**3)
-        g[~np.isfinite(g)] = 0.0
-        reach = g > 0
-        if reach.any():
-            t_min = min(t_min, float(path[reach].min()))
-            t_max = max(t_max, float(path[reach].max()))
-        g_max = np.maximum(g_max, g.max(axis=0))
+    for b0 in range(0, patches.count, chunk):  # compiled, in parallel over voxels; chunks for progress
+        geometry_reach(x, d1, cos_l, patches.points[b0:b0 + chunk], patches.normals[b0:b0 + chunk],
+                       fixed[b0:b0 + chunk], g_max, path_min, path_max)
         if progress is not None:
             progress(min(b0 + chunk, patches.count), patches.count)
+    t_min, t_max = float(path_min.min()), float(path_max.max())
     from nlospipe.grid import C_LIGHT_M_PER_NS
 
     time_ns = np.asarray(time_ns, float)

@@ -70,3 +70,21 @@ def test_seeded_runs_are_reproducible_and_iterations_checked():
     assert operator_norm_squared(op, rng=np.random.default_rng(5)) == operator_norm_squared(op, rng=5)
     with pytest.raises(ValueError, match="iterations"):
         operator_norm_squared(op, iterations=0)
+
+
+def test_a_positive_start_settles_sooner_on_a_non_negative_operator():
+    """Perron-Frobenius: for A >= 0 the top singular vector is non-negative, and a positive start
+    is near it. Both starts reach ||A||^2; the positive one in fewer steps at the same tolerance."""
+    rng = np.random.default_rng(3)
+    a = rng.random((300, 200)) ** 4  # non-negative, one dominant direction plus a spread tail
+    exact = np.linalg.norm(a, 2) ** 2
+    steps = {}
+    for name, start in (("random", None), ("ones", np.ones(200))):
+        for k in range(1, 40):
+            est = operator_norm_squared(MatrixLinop(a), iterations=k, tol=0.0, rng=0, start=start)
+            if abs(est - exact) <= 1e-6 * exact:
+                steps[name] = k
+                break
+    assert steps["ones"] < steps["random"]
+    with pytest.raises(ValueError, match="zero"):
+        operator_norm_squared(MatrixLinop(a), start=np.zeros(200))
