@@ -38,7 +38,7 @@ from nlospipe.rig.geometry import WallMap, laser_spot_normal, valid_pixel_mask, 
 from nlospipe.simulator.radiometry import signal_constant, vignetting
 from nlospipe.transport.support_kernels import geometry_reach
 from nlospipe.transport.operator import (ProceduralTransport, SparseTransport, TimeBins, TransportGeometry,
-                                         build_sparse, estimate_sparse_bytes)
+                                         build_linear_transpose, build_sparse, estimate_sparse_bytes)
 
 
 @dataclass(frozen=True)
@@ -362,7 +362,8 @@ def _build(geom: TransportGeometry, cache: Path | None, info: dict, progress):
             last[0] = done
 
         matrix = build_sparse(geom, progress=report)
-    op = SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape)
+    matrix_t = build_linear_transpose(geom) if geom.kernel == "linear" else None
+    op = SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape, matrix_t=matrix_t)
     if cache is not None:
         from nlospipe.stores.store import create_store
 

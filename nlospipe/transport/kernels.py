@@ -177,6 +177,47 @@ def linear_csr_fill(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_
                 cursor[k0 + 1] += 1
 
 
+@njit(parallel=True, cache=True, nogil=True)
+def linear_csr_t_counts(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns,
+                        n_bins):  # pragma: no cover - compiled
+    """Entries per active voxel of the linear-kernel ``P^T`` (the taps :func:`linear_csr_counts` counts)."""
+    n_pix, m = w.shape[0], x.shape[0]
+    counts = np.zeros(m, np.int64)
+    for j in prange(m):
+        c = 0
+        for p in range(n_pix):
+            k0, a, b = _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns,
+                                    step_ns, p, j)
+            if 0 <= k0 < n_bins and np.float32(a) != 0:
+                c += 1
+            if 0 <= k0 + 1 < n_bins and np.float32(b) != 0:
+                c += 1
+        counts[j] = c
+    return counts
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def linear_csr_t_fill(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns, n_bins,
+                      offsets, indices, data):  # pragma: no cover - compiled
+    """Fill the rows of the linear-kernel ``P^T`` in bin-major column order (column ``k N + p`` is
+    P's row ``p T + k``): active voxel ``j``'s entries from ``offsets[j]``, in pixel order (not
+    sorted by column)."""
+    n_pix, m = w.shape[0], x.shape[0]
+    for j in prange(m):
+        i = offsets[j]
+        for p in range(n_pix):
+            k0, a, b = _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns,
+                                    step_ns, p, j)
+            if 0 <= k0 < n_bins and np.float32(a) != 0:
+                indices[i] = k0 * n_pix + p
+                data[i] = np.float32(a)
+                i += 1
+            if 0 <= k0 + 1 < n_bins and np.float32(b) != 0:
+                indices[i] = (k0 + 1) * n_pix + p
+                data[i] = np.float32(b)
+                i += 1
+
+
 @njit(cache=True, nogil=True)
 def column_square_sums(indices, data, n_cols):  # pragma: no cover - compiled
     """``sum_i data[i]^2`` per column index, float64 (the squared column norms of a CSR matrix)."""

@@ -472,6 +472,45 @@ def build_sparse(geom: TransportGeometry, chunk_pixels: int | None = None,
     return mat
 
 
+def _linear_args(pre: _Precomputed) -> tuple:
+    """The compiled linear-kernel loops' arguments (:mod:`nlospipe.transport.kernels`)."""
+    geom = pre.geom
+    return (pre.x, pre.x_sq, pre.r_l, pre.amp_l, np.ascontiguousarray(pre.w, np.float64), pre.w_sq,
+            np.ascontiguousarray(pre.nw, np.float64), pre.w_dot_nw, np.asarray(pre.path_const, np.float64),
+            1.0 / geom.c_light, float(geom.bins.start_ns), float(geom.bins.step_ns), int(geom.n_bins))
+
+
+def build_linear_transpose(geom: TransportGeometry) -> sp.csr_matrix:
+    """``P^T`` of the linear kernel in the bin-major column order of :func:`bin_major_transpose`,
+    built directly by compiled loops in parallel over voxels (the same taps as :func:`build_sparse`),
+    so the transpose pass over P is not needed: on the validation tilted scene (26.7 M non-zeros)
+    0.16 s against 0.38 s. A row's entries are in pixel order, not sorted by column (the product
+    does not need it; measured 13.1 against 12.6 ms per adjoint)."""
+    from nlospipe.transport.kernels import linear_csr_t_counts, linear_csr_t_fill
+
+    if geom.kernel != "linear":
+        raise ValueError(f"build_linear_transpose: the {geom.kernel!r} kernel has no compiled transpose")
+    pre = _Precomputed(geom)
+    n_rows, n_cols = geom.n_pixels * geom.n_bins, geom.grid.size
+    args = _linear_args(pre)
+    counts = linear_csr_t_counts(*args)
+    nnz = int(counts.sum())
+    if nnz > _INT32_MAX or n_rows > _INT32_MAX:
+        raise ValueError(f"P^T with {nnz} non-zeros and {n_rows} columns does not fit int32 indices")
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    indices = np.empty(nnz, np.int32)
+    data = np.empty(nnz, np.float32)
+    linear_csr_t_fill(*args, offsets, indices, data)
+    row_counts = np.zeros(n_cols, np.int64)
+    row_counts[pre.cols] = counts
+    indptr = np.concatenate([[0], np.cumsum(row_counts)]).astype(np.int32)
+    if not np.all(np.diff(pre.cols) > 0):  # the rows were filled in the order of pre.cols
+        raise AssertionError("build_linear_transpose: active voxels must be in increasing order")
+    mat = sp.csr_matrix((data, indices, indptr), shape=(n_cols, n_rows), copy=False)
+    mat.has_sorted_indices = False
+    return mat
+
+
 def _build_linear_csr(pre: _Precomputed, n_rows: int, n_cols: int, progress) -> sp.csr_matrix:
     """The linear-kernel ``P`` built by compiled loops (:func:`nlospipe.transport.kernels.linear_csr_fill`):
     the same entries as the chunked numpy path (``chunk_pixels`` given), counted, then written in
@@ -479,9 +518,7 @@ def _build_linear_csr(pre: _Precomputed, n_rows: int, n_cols: int, progress) -> 
     from nlospipe.transport.kernels import linear_csr_counts, linear_csr_fill
 
     geom = pre.geom
-    args = (pre.x, pre.x_sq, pre.r_l, pre.amp_l, np.ascontiguousarray(pre.w, np.float64), pre.w_sq,
-            np.ascontiguousarray(pre.nw, np.float64), pre.w_dot_nw, np.asarray(pre.path_const, np.float64),
-            1.0 / geom.c_light, float(geom.bins.start_ns), float(geom.bins.step_ns), int(geom.n_bins))
+    args = _linear_args(pre)
     counts = linear_csr_counts(*args)
     nnz = int(counts.sum())
     if nnz > _INT32_MAX:
@@ -514,6 +551,10 @@ class SparseTransport(MatrixLinop):
         ready matrix from :func:`build_sparse`, which then needs ``oshape`` and ``ishape``.
     chunk_pixels, progress
         Passed to :func:`build_sparse`.
+    matrix_t
+        ``P^T`` in bin-major order when the caller has it (:func:`build_linear_transpose`); else it
+        is formed from ``matrix`` (:func:`bin_major_transpose`). Built directly for a geometry with
+        the linear kernel.
 
     Forward and adjoint run :class:`~nlospipe.transport.kernels.CsrKernel` (numba, all
     threads, float32 accumulation) on ``matrix`` and on the CSR matrix of its transpose, the
@@ -521,11 +562,13 @@ class SparseTransport(MatrixLinop):
     """
 
     def __init__(self, geom_or_matrix, oshape=None, ishape=None, chunk_pixels: int | None = None,
-                 progress: Callable[[int, int], None] | None = None):
+                 progress: Callable[[int, int], None] | None = None, matrix_t: sp.csr_matrix | None = None):
         if isinstance(geom_or_matrix, TransportGeometry):
             self.geom = geom_or_matrix
             matrix = build_sparse(geom_or_matrix, chunk_pixels=chunk_pixels, progress=progress)
             oshape, ishape = geom_or_matrix.oshape, geom_or_matrix.ishape
+            if geom_or_matrix.kernel == "linear" and matrix_t is None:
+                matrix_t = build_linear_transpose(geom_or_matrix)
         else:
             self.geom = None
             matrix = sp.csr_matrix(geom_or_matrix)
@@ -533,7 +576,9 @@ class SparseTransport(MatrixLinop):
                 raise ValueError("SparseTransport(matrix) needs oshape=(N, T) and ishape=(nz, ny, nx)")
         super().__init__(matrix.astype(np.float32, copy=False), oshape=oshape, ishape=ishape,
                          dtype=np.float32, transpose=False)
-        self._matrix_t = bin_major_transpose(self.matrix, *self.oshape)
+        if matrix_t is not None and matrix_t.shape != (self.matrix.shape[1], self.matrix.shape[0]):
+            raise ValueError(f"SparseTransport: matrix_t of shape {matrix_t.shape} is not the transpose's shape")
+        self._matrix_t = bin_major_transpose(self.matrix, *self.oshape) if matrix_t is None else matrix_t
         self._kernel = CsrKernel(self.matrix)
         self._kernel_t = CsrKernel(self._matrix_t)
 

@@ -19,7 +19,9 @@ from nlospipe.transport.operator import (
     SparseTransport,
     TimeBins,
     TransportGeometry,
+    bin_major_transpose,
     brute_force_transient,
+    build_linear_transpose,
     build_sparse,
     estimate_sparse_bytes,
     estimate_sparse_nnz,
@@ -561,3 +563,23 @@ def test_compiled_linear_build_equals_the_chunked_one(window):
     np.testing.assert_array_equal(compiled.indptr, chunked.indptr)
     np.testing.assert_array_equal(compiled.indices, chunked.indices)
     np.testing.assert_allclose(compiled.data, chunked.data, rtol=2e-6, atol=0)
+
+
+@pytest.mark.parametrize("window", sorted(WINDOWS))
+def test_the_directly_built_transpose_equals_the_transpose_of_p(window):
+    """build_linear_transpose gives bin_major_transpose(P)'s rows (entries in pixel order instead of
+    sorted), and a SparseTransport built from the geometry uses it: its adjoint is P^T y."""
+    geom = make_geom("linear", bins=WINDOWS[window], wall_points=_wall_points(5, 4))
+    matrix = build_sparse(geom)
+    direct = build_linear_transpose(geom)
+    want = bin_major_transpose(matrix, geom.n_pixels, geom.n_bins)
+    got = direct.copy()
+    got.sort_indices()
+    np.testing.assert_array_equal(got.indptr, want.indptr)
+    np.testing.assert_array_equal(got.indices, want.indices)
+    np.testing.assert_array_equal(got.data, want.data)
+    op = SparseTransport(geom)
+    y = np.random.default_rng(4).standard_normal(op.oshape).astype(np.float32)
+    np.testing.assert_allclose(op.adjoint(y).ravel(), matrix.T @ y.ravel(), rtol=1e-4, atol=1e-5 * np.abs(matrix.data).max())
+    with pytest.raises(ValueError, match="no compiled transpose"):
+        build_linear_transpose(make_geom("gaussian", bins=WINDOWS[window], wall_points=_wall_points(5, 4)))
