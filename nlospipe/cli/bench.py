@@ -13,7 +13,7 @@ from nlospipe.cli.common import user_errors
 def bench(
     workload: str = typer.Argument("small", help="small (seconds), paper (165x120 px, 5 cm voxels), fine (2.5 cm) or "
                                    "validation (the independent renders of ../shared/validation; configs default, "
-                                   "admm, fbp)"),
+                                   "points, admm, fbp)"),
     validation_dir: Path = typer.Option(None, "--validation-dir", help="validation: folder of SCENE.hdf5 and "
                                         "SCENE.truth.npz (default: ../shared/validation beside the checkout)"),
     output: Path = typer.Option(Path("run/bench"), "-o", "--output", help="folder for the simulated stores and results"),
@@ -21,7 +21,8 @@ def bench(
                                 help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp (baseline), "
                                      "c2f (coarse-to-fine: solve at twice the voxel edge, then only near the coarse surface), "
                                      "precond (full with --precondition); default full,prefactored,fast,fbp "
-                                     "(validation: default,admm,fbp; also wall1 = default with --pixel-bin 1, pmd = the render measured by the paper rig's PMD sensor and reconstructed from C P)"),
+                                     "(validation: default,points,admm,fbp, points = default with --orientation off; also wall1 = default with "
+                                     "--pixel-bin 1, pmd = the render measured by the paper rig's PMD sensor and reconstructed from C P)"),
     scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
     scaling: bool = typer.Option(False, "--scaling", metavar="", help="also time P against pixels, voxels and time bins"),
 ):

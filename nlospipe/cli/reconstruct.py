@@ -75,6 +75,10 @@ def reconstruct(
                                     "counts; the data's own smoothed signal sets it, whatever its units), uniform, "
                                     "or auto (poisson for time-resolved transients: time model none and depth "
                                     "substeps above 1; uniform otherwise; docs/reconstruct.md)"),
+    orientation: str = typer.Option("auto", "--orientation", help="solve once more with every voxel a facet tilted "
+                                    "like the surface the first solve found (slopes from its depth map): on, off, or "
+                                    "auto (on where NNLS fits a time-resolved transient with the sparse linear "
+                                    "operator; about twice the time; docs/reconstruct.md)"),
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
@@ -121,7 +125,7 @@ def reconstruct(
                                    max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
                                    time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine,
                                    depth_substeps=depth_substeps, solver=solver_name, data_support=data_support,
-                                   noise_model=noise_model, cache_dir=str(cache_dir) if cache_dir is not None else None)
+                                   noise_model=noise_model, orientation=orientation, cache_dir=str(cache_dir) if cache_dir is not None else None)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress(), nnls)
     console.print(f"wrote volume store {path}")
 

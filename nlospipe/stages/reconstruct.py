@@ -23,9 +23,10 @@ from nlospipe.rig.geometry import MAX_DEPTH_SUBSTEPS, auto_depth_substeps, laser
 from nlospipe.solvers.admm import ADMMSettings, solve_irl1
 from nlospipe.solvers.linop import Compose, Linop, Multiply
 from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
-from nlospipe.stages import data_support, model, noise_weights, operator_cache, refine
+from nlospipe.stages import data_support, model, noise_weights, operator_cache, orientation, refine
 from nlospipe.stages.refine import Refinement
 from nlospipe.stores.store import Store, check_output_path, create_store, open_store
+from nlospipe.transport.operator import TransportGeometry
 
 
 TIME_MODELS = ("auto", "weighted", "response", "blur", "none")
@@ -59,7 +60,10 @@ class ReconstructSettings:
     with depth substeps above 1); ``noise_model`` weighs the transient's samples by their noise
     (:mod:`nlospipe.stages.noise_weights`): ``poisson`` (variance proportional to the signal, as for
     photon or path counts), ``uniform``, or ``auto`` (poisson for time-resolved transients: time
-    model ``none`` and depth substeps above 1; uniform otherwise)."""
+    model ``none`` and depth substeps above 1; uniform otherwise); ``orientation`` re-solves once with
+    every voxel a facet tilted like the surface the first solve found
+    (:mod:`nlospipe.stages.orientation`): ``on``, ``off`` or ``auto`` (on where NNLS fits a
+    time-resolved transient with the sparse linear-kernel operator)."""
 
     voxel_size_m: float | None = None
     pixel_bin: int = 0
@@ -76,9 +80,13 @@ class ReconstructSettings:
     solver: str = "auto"
     data_support: str = "auto"
     noise_model: str = "auto"
+    orientation: str = "auto"
     cache_dir: str | None = None
 
     def __post_init__(self):
+        if self.orientation not in orientation.ORIENTATION_MODES:
+            raise SettingsError(f"orientation must be one of {', '.join(orientation.ORIENTATION_MODES)}, "
+                                f"got {self.orientation!r}")
         if self.noise_model not in noise_weights.NOISE_MODELS:
             raise SettingsError(f"noise model must be one of {', '.join(noise_weights.NOISE_MODELS)}, "
                                 f"got {self.noise_model!r}")
@@ -259,6 +267,15 @@ class Problem:
     inputs: list[Store]
     info: dict
     column_norms: np.ndarray
+    geometry: TransportGeometry | None = None
+    """P's geometry (wall patches, grid, bins, active voxels)."""
+    row_weights: np.ndarray | None = None
+    """The noise weights (patches, bins) in the data term, None for uniform."""
+    data_weights: np.ndarray | None = None
+    """All row weights of the data term (noise weights times 0 for empty patches), None for none."""
+    weighted_transport: bool = False
+    """Whether the data term is ``diag(data_weights) P`` (``P`` itself without weights): transient
+    input with time model ``none``, where the orientation pass can swap ``P``."""
 
 
 def exposure_scale(store: Store, rig: Rig) -> float:
@@ -457,13 +474,17 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             data = data @ w.T
             info["whitened_rank"] = int(correlation.shape[0])
         data_op = Compose([CorrelationLinop(correlation, patches.count), p_op])
+    data_weights = row_weights
     if not weights.all():
-        data_op = Compose([Multiply(data_op.oshape, weights[:, None] * np.ones(data_op.oshape, np.float32)), data_op])
+        empty = weights[:, None] * np.ones(data_op.oshape, np.float32)
+        data_op = Compose([Multiply(data_op.oshape, empty), data_op])
         data = data * weights[:, None]
+        data_weights = empty if row_weights is None else empty * row_weights
     # the solvers' column normalisation and L1 weights follow the weighted data term (with a time
     # blur between W and P, the norms of W P stand in for those of W B P)
+    plain = correlation is None and info.get("time_model") == "none"
     return Problem(rig, grid, data_op, data.astype(np.float32), patches, inputs, info,
-                   model.column_norms(p_op, row_weights=row_weights))
+                   model.column_norms(p_op, row_weights=row_weights), geom, row_weights, data_weights, plain)
 
 
 @dataclass
@@ -534,6 +555,80 @@ def relative_residual(problem: Problem, volume: np.ndarray) -> float:
     return float(np.linalg.norm(problem.data_op.forward(np.asarray(volume, np.float32)) - problem.data)) / b_norm
 
 
+def _solve(method: str, problem: Problem, solver: ADMMSettings, nnls: NNLSSettings, coarse: CoarseStage | None,
+           progress, label: str = ""):
+    """One solve of ``problem`` with ``method`` (``nnls`` or ``admm``), with its progress bar."""
+    if method == "nnls":
+        with progress.task(f"NNLS (FISTA){label}", total=nnls.max_iter) as advance:
+            def show_nnls(record):
+                advance(1, status=f"it {record.iteration} residual {record.primal_residual:.3f} "
+                                  f"change {record.dual_residual:.1e}")
+
+            return solve_nnls(problem.data_op, problem.data, problem.column_norms, nnls, callback=show_nnls)
+    total = solver.irl1_rounds * solver.max_iter
+    with progress.task(f"ADMM + IRL1{label}", total=total) as advance:
+        def show(record):
+            advance(1, status=f"round {record.round + 1} it {record.iteration} obj {record.objective:.4g} "
+                              f"r {record.primal_residual:.2e} s {record.dual_residual:.2e}")
+
+        return solve_irl1(problem.data_op, problem.data, solver, callback=show, column_norms=problem.column_norms,
+                          column_norm_max=None if coarse is None else coarse.column_norm_max)
+
+
+def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMSettings = ADMMSettings(),
+                  nnls: NNLSSettings = NNLSSettings(), coarse: CoarseStage | None = None, progress=QUIET):
+    """Solve with the solver :func:`choose_solver` picks, then, where ``settings.orientation`` resolves
+    on (:func:`nlospipe.stages.orientation.resolve_orientation`), once more on facets
+    (:func:`oriented_problem`). Returns ``(problem, result, method)``: the problem of the last solve
+    (its ``info["orientation"]`` records the pass)."""
+    method = choose_solver(settings.solver, problem.info["depth_substeps"])
+    try:
+        orient = orientation.resolve_orientation(settings.orientation, method, problem.info.get("time_model", "capture"),
+                                                 settings.kernel, settings.operator)
+    except ValueError as exc:
+        raise SettingsError(f"--orientation on: {exc}") from exc
+    if orient and (coarse is not None or not problem.weighted_transport):
+        raise SettingsError("--orientation on cannot be combined with coarse-to-fine (use --coarse-to-fine 1)")
+    result = _solve(method, problem, solver, nnls, coarse, progress)
+    if orient:
+        problem, record = oriented_problem(problem, result.volume, progress)
+        result = _solve(method, problem, solver, nnls, coarse, progress, " on facets")
+        problem.info["orientation"] = record.to_dict()
+        progress.note(f"orientation pass: {record.sloped_columns} columns tilted (mean |dz/dx| "
+                      f"{record.mean_abs_slope_x:.2f}, |dz/dy| {record.mean_abs_slope_y:.2f}), solved again on facets")
+    return problem, result, method
+
+
+def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET) -> tuple[Problem, orientation.OrientationRecord]:
+    """``problem`` with ``P`` rebuilt as facets tilted like the surface in ``volume``
+    (:mod:`nlospipe.stages.orientation`), read with the default detection of the input's units.
+    The data, the noise weights and the active voxels stay; the column norms are the new P's."""
+    from nlospipe.stages.surface import default_detection, surface_maps
+    from nlospipe.transport.facets import FACET_SAMPLES, build_facet_sparse
+    from nlospipe.transport.operator import SparseTransport
+
+    if not problem.weighted_transport or problem.geometry is None:
+        raise SettingsError("the orientation pass needs a transient whose data term is the transport P itself")
+    t0 = time.perf_counter()
+    threshold, relative = default_detection(bool(problem.inputs[0].metadata.get("calibrated_units", True)))
+    maps = surface_maps(volume, problem.grid, threshold, relative)
+    gx, gy = orientation.surface_slopes(maps, problem.grid)
+    geom = problem.geometry
+    slopes = orientation.voxel_slopes(gx, gy, problem.grid, geom.active_indices())
+    with progress.task("building P of facets", total=1) as advance:
+        p_op = SparseTransport(build_facet_sparse(geom, slopes, FACET_SAMPLES), oshape=geom.oshape, ishape=geom.ishape)
+        advance(1)
+    data_op = p_op if problem.data_weights is None else Compose([Multiply(p_op.oshape, problem.data_weights), p_op])
+    sloped = np.maximum(np.abs(gx), np.abs(gy)) > orientation.TILTED_SLOPE
+    record = orientation.OrientationRecord(
+        int(sloped.sum()), float(np.abs(gx[sloped]).mean()) if sloped.any() else 0.0,
+        float(np.abs(gy[sloped]).mean()) if sloped.any() else 0.0, FACET_SAMPLES, time.perf_counter() - t0)
+    info = dict(problem.info)
+    info["operator"] = {**info.get("operator", {}), "facet_nnz": int(p_op.matrix.nnz)}
+    return replace(problem, data_op=data_op, column_norms=model.column_norms(p_op, row_weights=problem.row_weights),
+                   info=info), record
+
+
 def reconstruct(input_path: str | Path, output: str | Path, calibration_path: str | Path | None = None,
                 settings: ReconstructSettings = ReconstructSettings(), solver: ADMMSettings = ADMMSettings(),
                 overwrite: bool = False, progress=QUIET, nnls: NNLSSettings = NNLSSettings()) -> Path:
@@ -548,24 +643,7 @@ def reconstruct(input_path: str | Path, output: str | Path, calibration_path: st
                            settings if coarse is None else replace(settings, depth_substeps=1), progress,
                            active=None if coarse is None else coarse.refinement.active)
     t_model = time.perf_counter() - t0
-    method = choose_solver(settings.solver, problem.info["depth_substeps"])
-    if method == "nnls":
-        with progress.task("NNLS (FISTA)", total=nnls.max_iter) as advance:
-            def show_nnls(record):
-                advance(1, status=f"it {record.iteration} residual {record.primal_residual:.3f} "
-                                  f"change {record.dual_residual:.1e}")
-
-            result = solve_nnls(problem.data_op, problem.data, problem.column_norms, nnls, callback=show_nnls)
-    else:
-        total = solver.irl1_rounds * solver.max_iter
-        with progress.task("ADMM + IRL1", total=total) as advance:
-            def show(record):
-                advance(1, status=f"round {record.round + 1} it {record.iteration} obj {record.objective:.4g} "
-                                  f"r {record.primal_residual:.2e} s {record.dual_residual:.2e}")
-
-            result = solve_irl1(problem.data_op, problem.data, solver, callback=show,
-                                column_norms=problem.column_norms,
-                                column_norm_max=None if coarse is None else coarse.column_norm_max)
+    problem, result, method = solve_problem(problem, settings, solver, nnls, coarse, progress)
     convergence = {"solver": method, "iterations": len(result.history),
                    "converged": bool(all(result.converged_rounds)),
                    "relative_residual": relative_residual(problem, result.volume)}

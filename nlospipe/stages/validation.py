@@ -12,6 +12,8 @@ ground-truth depth and albedo map each (its README). For every scene this bench
    ``admm``     the same model solved with the paper's ADMM + IRL1 and priors (``--solver admm``);
    ``wall1``    ``default`` with every wall point its own patch (``--pixel-bin 1``; the automatic bin
                 makes patches up to one voxel wide, 2 x 2 points here);
+   ``points``   ``default`` without the orientation pass (``--orientation off``: point voxels, one
+                solve; the fast path);
    ``fbp``      the baseline: filtered backprojection of the same data
                 (:func:`nlospipe.stages.bench.filtered_backprojection`) on the classic model: cubic
                 5 cm voxels, every voxel the geometry reaches (no depth substeps, no data support);
@@ -48,8 +50,8 @@ SCENES = ("boards", "tilted", "sphere", "letters")
 VOLUME = (-1.25, -0.75, 1.5, 0.25, 0.75, 3.5)
 """The paper rig's hidden-volume box (metres), the box the validation README scores on."""
 VOXEL_M = 0.05
-CONFIGS = ("default", "admm", "fbp", "wall1", "pmd")
-DEFAULT_CONFIGS = ("default", "admm", "fbp")
+CONFIGS = ("default", "admm", "fbp", "wall1", "points", "pmd")
+DEFAULT_CONFIGS = ("default", "points", "admm", "fbp")
 PMD_RIG = ROOT / "calib" / "rigs" / "paper.toml"
 """The sensor rig of the ``pmd`` configuration."""
 PMD_FRAMES = 10
@@ -115,11 +117,10 @@ def prepare_pmd(transient: Path, folder: Path) -> tuple[Path, Path]:
 def _run_config(args) -> dict:
     """Child process: one configuration on one imported scene."""
     config, transient, calibration = args
-    from nlospipe.solvers.admm import ADMMSettings, solve_irl1
-    from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
     from nlospipe.stages.bench import filtered_backprojection
     from nlospipe.stages.evaluate import compare, truth_for
-    from nlospipe.stages.reconstruct import ReconstructSettings, choose_solver, load_problem, relative_residual
+    from nlospipe.stages.reconstruct import (ReconstructSettings, choose_solver, load_problem, relative_residual,
+                                             solve_problem)
     from nlospipe.stages.surface import default_detection
     from nlospipe.stores.store import open_store
 
@@ -130,6 +131,8 @@ def _run_config(args) -> dict:
         settings = replace(settings, depth_substeps=1, data_support="off")
     if config == "wall1":
         settings = replace(settings, pixel_bin=1)
+    if config == "points":
+        settings = replace(settings, orientation="off")
     t0 = time.perf_counter()
     problem = load_problem(transient, calibration, settings)
     t_model = time.perf_counter() - t0
@@ -138,11 +141,8 @@ def _run_config(args) -> dict:
     iterations = 0
     if method == "fbp":
         volume = filtered_backprojection(problem.data_op, problem.data)
-    elif method == "nnls":
-        result = solve_nnls(problem.data_op, problem.data, problem.column_norms, NNLSSettings())
-        volume, iterations = result.volume, len(result.history)
-    else:
-        result = solve_irl1(problem.data_op, problem.data, ADMMSettings(), column_norms=problem.column_norms)
+    else:  # as reconstruct solves: the chosen solver, then the orientation pass where it applies
+        problem, result, method = solve_problem(problem, settings)
         volume, iterations = result.volume, len(result.history)
     t_solve = time.perf_counter() - t1
     store = open_store(transient)

@@ -22,8 +22,8 @@ from nlospipe.stores.store import create_store, open_store
 pytestmark = pytest.mark.skipif(not (DEFAULT_DIR / "letters.hdf5").exists(),
                                 reason=f"validation set not found at {DEFAULT_DIR} (it lives in ../shared)")
 
-# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.94 / 0.118 and 0.87 / 0.075
-FLOORS = {"letters": (0.90, 0.15), "boards": (0.83, 0.10)}
+# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.96 / 0.138 and 0.93 / 0.097
+FLOORS = {"letters": (0.90, 0.15), "boards": (0.83, 0.13)}
 
 
 @pytest.fixture(scope="module")
@@ -109,14 +109,20 @@ def test_the_data_support_keeps_the_true_surfaces(imported):
     assert full.info["data_support_voxels"] < 0.1 * full.grid.size
 
 
-def test_noise_weights_hold_back_phantoms_on_the_tilted_board(tmp_path):
-    """The default noise model (poisson weights) against uniform weights on the same data: the data
-    term is the uniform one times the weights, and the phantom columns on the tilted board fall
-    (measured 0.29 -> 0.135 at recall 0.60 -> 0.65, docs/reconstruct.md)."""
+@pytest.fixture(scope="module")
+def tilted(tmp_path_factory):
+    path = tmp_path_factory.mktemp("tilted") / "tilted.zarr"
+    import_tal(DEFAULT_DIR / "tilted.hdf5", path, VOLUME, VOXEL_M, DEFAULT_DIR / "tilted.truth.npz")
+    return path
+
+
+def test_noise_weights_hold_back_phantoms_on_the_tilted_board(tilted):
+    """The default noise model (poisson weights) against uniform weights on the same data (point
+    voxels, one solve): the data term is the uniform one times the weights, and the phantom columns
+    on the tilted board fall (measured 0.29 -> 0.135 at recall 0.60 -> 0.65, docs/reconstruct.md)."""
     from nlospipe.stages.noise_weights import poisson_weights
 
-    path = tmp_path / "tilted.zarr"
-    import_tal(DEFAULT_DIR / "tilted.hdf5", path, VOLUME, VOXEL_M, DEFAULT_DIR / "tilted.truth.npz")
+    path = tilted
     truth = None
     scores = {}
     for noise in ("uniform", "auto"):
@@ -133,3 +139,21 @@ def test_noise_weights_hold_back_phantoms_on_the_tilted_board(tmp_path):
         rates[noise] = (m["recall_10cm"], m["false_positive_rate"])
     assert rates["auto"][1] <= 0.18 and rates["auto"][1] < rates["uniform"][1] - 0.08
     assert rates["auto"][0] >= rates["uniform"][0] - 0.02
+
+
+def test_the_orientation_pass_finds_more_of_the_tilted_board(tilted, tmp_path):
+    """The default reconstruction (with the orientation pass) against --orientation off on the tilted
+    board: measured 0.79 / 0.090 with a signed median depth error of -3.0 cm, against 0.65 / 0.135
+    and -5.2 cm (docs/reconstruct.md)."""
+    from nlospipe.stages.evaluate import evaluate
+
+    scores = {}
+    for mode in ("auto", "off"):
+        volume = reconstruct(tilted, tmp_path / f"v-{mode}.zarr", settings=ReconstructSettings(orientation=mode))
+        scores[mode] = evaluate(volume, tilted)
+        record = open_store(volume, "volume").metadata["model"].get("orientation")
+        assert (record is not None) == (mode == "auto")
+    on, off = scores["auto"], scores["off"]
+    assert on["recall_10cm"] >= 0.75 and on["false_positive_rate"] <= 0.12
+    assert (on["recall_10cm"] - on["false_positive_rate"]) > (off["recall_10cm"] - off["false_positive_rate"]) + 0.1
+    assert abs(on["depth_signed_median_m"]) < abs(off["depth_signed_median_m"]) - 0.01

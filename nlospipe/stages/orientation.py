@@ -1,0 +1,114 @@
+r"""Orientation pass: re-solve with every voxel a facet tilted like the surface the first solve found.
+
+The first solve (point voxels, :mod:`nlospipe.transport.operator`) places the surface in depth.
+Its depth map ``d(x, y)`` gives each detected column a slope. Over the detected columns within
+:data:`WINDOW` columns whose depth lies within :data:`MAX_JUMP_M` of the column's own (so that the
+slope is the surface's own and not the step to another object), the least-squares plane is
+
+.. math::
+
+    d(x_i, y_i) \approx d_0 + g_x (x_i - x) + g_y (y_i - y),
+
+fitted where at least :data:`MIN_NEIGHBOURS` columns take part. ``(g_x, g_y)`` are clipped to
+:data:`MAX_SLOPE` (about 56 degrees). Columns without a slope (undetected, too few neighbours)
+get ``0``, a facet facing the wall. Every voxel of a column takes its column's slope, and ``P`` is
+rebuilt with facets (:func:`nlospipe.transport.facets.build_facet_sparse`). The same data term
+(with the same noise weights) is then solved again from zero with the same solver settings.
+
+Why: with point voxels the 35-degree board of the validation set came out as two terraces facing
+the wall, 5.2 cm too near it, with its middle missing. The facet model knows that a tilted
+surface spans depths across one column and sends its light unevenly towards the wall. Measured
+on the four validation renders (one pass, ``S = 2``; docs/reconstruct.md): tilted went from
+0.65 / 0.135 (recall at 10 cm / false positives) to 0.81 / 0.114, with the signed median depth
+error -5.2 to -3.0 cm. The other scenes changed by a few columns. The window, jump and clip were
+chosen on the same renders (a 5 x 5 window with a 15 cm jump left tilted unchanged), so those
+numbers are not an independent test of these constants.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from nlospipe.grid import VoxelGrid
+from nlospipe.stages.surface import SurfaceMaps
+
+WINDOW = 3
+"""Neighbourhood half-width, columns (a 7 x 7 window)."""
+
+MAX_JUMP_M = 0.4
+"""Neighbours whose depth differs from the column's by more than this are another surface (m)."""
+
+MIN_NEIGHBOURS = 5
+"""Columns (the column itself included) a plane fit needs."""
+
+MAX_SLOPE = 1.5
+"""Largest |dz/dx| or |dz/dy| a column may take."""
+
+TILTED_SLOPE = 0.05
+"""A column counts as tilted in the record above this |dz/dx| or |dz/dy| (about 3 degrees)."""
+
+ORIENTATION_MODES = ("auto", "on", "off")
+
+
+def surface_slopes(maps: SurfaceMaps, grid: VoxelGrid, window: int = WINDOW, max_jump_m: float = MAX_JUMP_M,
+                   min_neighbours: int = MIN_NEIGHBOURS, max_slope: float = MAX_SLOPE) -> tuple[np.ndarray, np.ndarray]:
+    """``(g_x, g_y)`` per column (ny, nx) of the module docstring; 0 where there is no fit."""
+    depth = np.where(maps.detected, maps.peak_depth_m, np.nan)
+    ny, nx = depth.shape
+    dx, dy = grid.voxel_size[0], grid.voxel_size[1]
+    gx, gy = np.zeros((ny, nx)), np.zeros((ny, nx))
+    for iy, ix in np.argwhere(np.isfinite(depth)):
+        y0, y1 = max(0, iy - window), min(ny, iy + window + 1)
+        x0, x1 = max(0, ix - window), min(nx, ix + window + 1)
+        patch = depth[y0:y1, x0:x1]
+        near = np.isfinite(patch) & (np.abs(patch - depth[iy, ix]) <= max_jump_m)
+        if near.sum() < min_neighbours:
+            continue
+        yy, xx = np.nonzero(near)
+        design = np.stack([(xx + x0 - ix) * dx, (yy + y0 - iy) * dy, np.ones(len(xx))], axis=1)
+        (sx, sy, _), *_ = np.linalg.lstsq(design, patch[near], rcond=None)
+        if math.isfinite(sx) and math.isfinite(sy):
+            gx[iy, ix] = float(np.clip(sx, -max_slope, max_slope))
+            gy[iy, ix] = float(np.clip(sy, -max_slope, max_slope))
+    return gx, gy
+
+
+def voxel_slopes(gx: np.ndarray, gy: np.ndarray, grid: VoxelGrid, active: np.ndarray) -> np.ndarray:
+    """(M, 2) slopes of the voxels with flat indices ``active`` (each takes its column's)."""
+    _, iy, ix = np.unravel_index(np.asarray(active), grid.shape)
+    return np.stack([gx[iy, ix], gy[iy, ix]], axis=1)
+
+
+def resolve_orientation(mode: str, solver: str, time_model: str, kernel: str, operator: str) -> bool:
+    """Whether the orientation pass runs: ``on``/``off`` as given (``on`` needs the sparse operator
+    with the linear kernel); ``auto`` where the NNLS solver fits a time-resolved transient (time
+    model ``none``) with the sparse linear-kernel operator."""
+    if mode not in ORIENTATION_MODES:
+        raise ValueError(f"orientation must be one of {', '.join(ORIENTATION_MODES)}, got {mode!r}")
+    possible = kernel == "linear" and operator == "sparse" and time_model == "none"
+    if mode == "on" and not possible:
+        raise ValueError("the orientation pass needs the sparse operator with the linear kernel on a transient "
+                         f"whose time model is none (got {operator}, {kernel}, time model {time_model})")
+    if mode == "auto":
+        return possible and solver == "nnls"
+    return mode == "on"
+
+
+@dataclass(frozen=True)
+class OrientationRecord:
+    """What the pass did, for the volume store: columns tilted by more than :data:`TILTED_SLOPE`, their
+    mean ``|g_x|`` and ``|g_y|``, the facet samples per axis, seconds (slopes and the facet P)."""
+
+    sloped_columns: int
+    mean_abs_slope_x: float
+    mean_abs_slope_y: float
+    facet_samples: int
+    seconds: float
+
+    def to_dict(self) -> dict:
+        return {"sloped_columns": self.sloped_columns, "mean_abs_slope_x": self.mean_abs_slope_x,
+                "mean_abs_slope_y": self.mean_abs_slope_y, "facet_samples": self.facet_samples,
+                "seconds": self.seconds}

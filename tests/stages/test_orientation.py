@@ -1,0 +1,72 @@
+"""Slopes of a depth map and when the orientation pass runs (stages/orientation.py)."""
+
+import numpy as np
+import pytest
+
+from nlospipe.grid import VoxelGrid
+from nlospipe.stages.orientation import resolve_orientation, surface_slopes, voxel_slopes
+from nlospipe.stages.surface import SurfaceMaps
+
+GRID = VoxelGrid((-0.5, -0.5, 1.5), (0.05, 0.05, 0.01), (200, 20, 20))
+
+
+def _maps(depth):
+    detected = np.isfinite(depth)
+    zeros = np.zeros(depth.shape)
+    return SurfaceMaps(np.nan_to_num(depth), np.nan_to_num(depth), zeros, detected.astype(float), detected, 0.5)
+
+
+def test_a_tilted_plane_gives_its_slope_and_a_flat_one_none():
+    x = np.arange(20) * 0.05
+    depth = np.full((20, 20), np.nan)
+    depth[2:12, 2:10] = 2.0 + 0.7 * x[None, 2:10]          # 35 degrees about y
+    depth[2:12, 12:18] = 1.6                                # facing the wall
+    gx, gy = surface_slopes(_maps(depth), GRID)
+    np.testing.assert_allclose(gx[2:12, 2:10], 0.7, atol=1e-9)
+    np.testing.assert_allclose(gy[2:12, 2:10], 0.0, atol=1e-9)
+    np.testing.assert_allclose(gx[2:12, 12:18], 0.0, atol=1e-9)
+    assert np.all(gx[~np.isfinite(depth)] == 0)
+
+
+def test_another_surface_beyond_the_jump_is_not_part_of_the_plane():
+    depth = np.full((20, 20), np.nan)
+    depth[:, :10] = 1.8
+    depth[:, 10:] = 2.6                                     # 0.8 m further: another object
+    gx, _ = surface_slopes(_maps(depth), GRID)
+    np.testing.assert_allclose(gx, 0.0, atol=1e-12)
+
+
+def test_lone_columns_get_no_slope_and_slopes_are_clipped():
+    depth = np.full((20, 20), np.nan)
+    depth[5, 5] = 2.0
+    depth[10:14, 0:20] = 1.6 + 3.0 * np.arange(20)[None, :] * 0.05 % 0.3  # steep saw teeth within 0.4 m
+    gx, gy = surface_slopes(_maps(depth), GRID)
+    assert gx[5, 5] == 0 and gy[5, 5] == 0
+    assert np.abs(gx).max() <= 1.5 and np.abs(gy).max() <= 1.5
+
+
+def test_every_voxel_takes_its_columns_slope():
+    gx = np.zeros((20, 20)); gx[3, 4] = 0.5
+    gy = np.zeros((20, 20)); gy[3, 4] = -0.2
+    active = np.ravel_multi_index(([0, 7, 9], [3, 3, 0], [4, 4, 0]), GRID.shape)
+    np.testing.assert_array_equal(voxel_slopes(gx, gy, GRID, active), [[0.5, -0.2], [0.5, -0.2], [0, 0]])
+
+
+@pytest.mark.parametrize(("mode", "solver", "time_model", "kernel", "operator", "expected"), [
+    ("auto", "nnls", "none", "linear", "sparse", True),
+    ("auto", "admm", "none", "linear", "sparse", False),
+    ("auto", "nnls", "blur", "linear", "sparse", False),
+    ("auto", "nnls", "none", "gaussian", "sparse", False),
+    ("auto", "nnls", "none", "linear", "procedural", False),
+    ("on", "admm", "none", "linear", "sparse", True),
+    ("off", "nnls", "none", "linear", "sparse", False),
+])
+def test_when_the_pass_runs(mode, solver, time_model, kernel, operator, expected):
+    assert resolve_orientation(mode, solver, time_model, kernel, operator) is expected
+
+
+def test_on_is_refused_where_facets_cannot_be_built():
+    with pytest.raises(ValueError, match="sparse operator with the linear kernel"):
+        resolve_orientation("on", "nnls", "capture", "linear", "sparse")
+    with pytest.raises(ValueError, match="auto, on, off"):
+        resolve_orientation("sometimes", "nnls", "none", "linear", "sparse")
