@@ -360,30 +360,40 @@ class CsrKernel:
         return out
 
 
-@njit(cache=True, nogil=True)
-def _transpose_in_row_order(indptr, indices, data, order, n_cols, out_indptr, out_indices,
-                            out_data):  # pragma: no cover - compiled
-    """Fill the CSR arrays of ``A^T`` with column ``i`` of ``A^T`` = row ``order[i]`` of ``A``."""
-    for j in range(indices.size):
-        out_indptr[indices[j] + 1] += 1
-    for c in range(n_cols):
-        out_indptr[c + 1] += out_indptr[c]
-    fill = out_indptr[:-1].copy()
-    for i in range(order.size):
-        r = order[i]
-        for j in range(indptr[r], indptr[r + 1]):
-            c = indices[j]
-            out_indices[fill[c]] = i
-            out_data[fill[c]] = data[j]
-            fill[c] += 1
+@njit(parallel=True, cache=True, nogil=True)
+def _transpose_counts(indptr, indices, order, block_starts, counts):  # pragma: no cover - compiled
+    """``counts[b, c]``: entries of column ``c`` among the rows ``order[i]``, ``i`` in block ``b``."""
+    for b in prange(block_starts.size - 1):
+        for i in range(block_starts[b], block_starts[b + 1]):
+            r = order[i]
+            for j in range(indptr[r], indptr[r + 1]):
+                counts[b, indices[j]] += 1
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _transpose_fill(indptr, indices, data, order, block_starts, cursor, out_indices, out_data):  # pragma: no cover
+    """Block ``b`` writes its entries of column ``c`` from ``cursor[b, c]`` on (the blocks' slots of a
+    column follow each other in block order, so every output row stays sorted)."""
+    for b in prange(block_starts.size - 1):
+        fill = cursor[b]
+        for i in range(block_starts[b], block_starts[b + 1]):
+            r = order[i]
+            for j in range(indptr[r], indptr[r + 1]):
+                c = indices[j]
+                out_indices[fill[c]] = i
+                out_data[fill[c]] = data[j]
+                fill[c] += 1
 
 
 def transpose_in_row_order(matrix: sp.csr_matrix, order: np.ndarray) -> sp.csr_matrix:
     """CSR of ``(Q A)^T`` for the row permutation ``Q`` that puts row ``order[i]`` of ``A`` at ``i``.
 
-    One counting pass over the non-zeros (the CSR-to-CSC transpose, visiting the rows in
-    ``order``), so the column indices of every output row come out sorted, with no temporary
-    beyond the output: ``nnz (4 + 4) + (C + 1) 4`` bytes for float32 values and int32 indices.
+    The CSR-to-CSC transpose visiting the rows in ``order``, in parallel over blocks of output
+    columns of equal non-zeros (one per numba thread): each block counts its entries per column,
+    the counts give every block its own slots in each output row, and the blocks fill them. The
+    column indices of every output row come out sorted. Beyond the output (``nnz (4 + 4) +
+    (C + 1) 4`` bytes for float32 values and int32 indices) it keeps two ``(threads, C)`` int64
+    tables. On the 50 M non-zeros of the validation tilted scene's facet P: 1.58 s serial.
     ``order`` must be a permutation of ``0 .. R-1`` (not checked beyond its length).
     """
     n_rows, n_cols = matrix.shape
@@ -392,11 +402,26 @@ def transpose_in_row_order(matrix: sp.csr_matrix, order: np.ndarray) -> sp.csr_m
         raise ValueError(f"order has {order.size} entries, the matrix {n_rows} rows")
     if n_rows > _INT32_MAX or matrix.nnz > _INT32_MAX:
         raise ValueError("transpose_in_row_order: the matrix does not fit int32 indices")
-    indptr = np.zeros(n_cols + 1, np.int32)
+    src_indptr, src_indices = _index_array(matrix.indptr), _index_array(matrix.indices)
+    # blocks of output columns i with equal non-zeros: the cumulative count along the order
+    row_nnz = np.diff(src_indptr.astype(np.int64))[order]
+    cumulative = np.concatenate([[0], np.cumsum(row_nnz)])
+    n_blocks = max(1, min(numba.get_num_threads(), n_rows))
+    targets = np.arange(n_blocks + 1) * (cumulative[-1] / n_blocks)
+    block_starts = np.searchsorted(cumulative, targets, side="left").astype(np.int64)
+    block_starts[0], block_starts[-1] = 0, n_rows
+    block_starts = np.minimum(np.maximum.accumulate(block_starts), n_rows)
+    counts = np.zeros((n_blocks, n_cols), np.int64)
+    with _LAUNCH_LOCK:
+        _transpose_counts(src_indptr, src_indices, order, block_starts, counts)
+    per_column = counts.sum(axis=0)
+    indptr = np.concatenate([[0], np.cumsum(per_column)]).astype(np.int32)
+    cursor = indptr[:-1].astype(np.int64)[None, :] + np.cumsum(counts, axis=0) - counts
     indices = np.empty(matrix.nnz, np.int32)
     data = np.empty(matrix.nnz, matrix.dtype)
-    _transpose_in_row_order(_index_array(matrix.indptr), _index_array(matrix.indices), matrix.data, order, n_cols,
-                            indptr, indices, data)
+    with _LAUNCH_LOCK:
+        _transpose_fill(src_indptr, src_indices, matrix.data, order, block_starts, np.ascontiguousarray(cursor),
+                        indices, data)
     out = sp.csr_matrix((data, indices, indptr), shape=(n_cols, n_rows), copy=False)
     out.has_sorted_indices = True
     return out
