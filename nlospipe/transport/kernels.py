@@ -122,22 +122,31 @@ def _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, 
     return int(k0), amp * (1.0 - frac), amp * frac
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _tap_count(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns, n_bins, p,
+               j):  # pragma: no cover - compiled
+    """How many of the pair's two taps fall inside 0..T-1 with a non-zero float32 weight."""
+    k0, a, b = _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns, p, j)
+    return int(0 <= k0 < n_bins and np.float32(a) != 0) + int(0 <= k0 + 1 < n_bins and np.float32(b) != 0)
+
+
 @njit(parallel=True, cache=True, nogil=True)
-def linear_csr_counts(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns,
-                      n_bins):  # pragma: no cover - compiled
-    """Entries per pixel of the linear-kernel P (taps inside 0..T-1 with a non-zero float32 weight)."""
+def linear_tap_counts(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns, n_bins,
+                      per_voxel):  # pragma: no cover - compiled
+    """Entries of the linear-kernel P per pixel, or with ``per_voxel`` per active voxel (the rows of ``P^T``)."""
     n_pix, m = w.shape[0], x.shape[0]
-    counts = np.zeros(n_pix, np.int64)
-    for p in prange(n_pix):
+    by_voxel = 1 if per_voxel else 0
+    outer = m if per_voxel else n_pix
+    inner = n_pix if per_voxel else m
+    counts = np.zeros(outer, np.int64)
+    for o in prange(outer):
         c = 0
-        for j in range(m):
-            k0, a, b = _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns,
-                                    step_ns, p, j)
-            if 0 <= k0 < n_bins and np.float32(a) != 0:
-                c += 1
-            if 0 <= k0 + 1 < n_bins and np.float32(b) != 0:
-                c += 1
-        counts[p] = c
+        for i in range(inner):
+            p = by_voxel * i + (1 - by_voxel) * o
+            j = by_voxel * o + (1 - by_voxel) * i
+            c += _tap_count(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns, n_bins,
+                            p, j)
+        counts[o] = c
     return counts
 
 
@@ -178,30 +187,11 @@ def linear_csr_fill(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_
 
 
 @njit(parallel=True, cache=True, nogil=True)
-def linear_csr_t_counts(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns,
-                        n_bins):  # pragma: no cover - compiled
-    """Entries per active voxel of the linear-kernel ``P^T`` (the taps :func:`linear_csr_counts` counts)."""
-    n_pix, m = w.shape[0], x.shape[0]
-    counts = np.zeros(m, np.int64)
-    for j in prange(m):
-        c = 0
-        for p in range(n_pix):
-            k0, a, b = _linear_taps(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns,
-                                    step_ns, p, j)
-            if 0 <= k0 < n_bins and np.float32(a) != 0:
-                c += 1
-            if 0 <= k0 + 1 < n_bins and np.float32(b) != 0:
-                c += 1
-        counts[j] = c
-    return counts
-
-
-@njit(parallel=True, cache=True, nogil=True)
 def linear_csr_t_fill(x, x_sq, r_l, amp_l, w, w_sq, nw, w_dot_nw, path_const, inv_c, start_ns, step_ns, n_bins,
                       offsets, indices, data):  # pragma: no cover - compiled
-    """Fill the rows of the linear-kernel ``P^T`` in bin-major column order (column ``k N + p`` is
-    P's row ``p T + k``): active voxel ``j``'s entries from ``offsets[j]``, in pixel order (not
-    sorted by column)."""
+    """Fill the rows of the linear-kernel ``P^T`` (their lengths from :func:`linear_tap_counts` with
+    ``per_voxel``) in bin-major column order (column ``k N + p`` is P's row ``p T + k``): active
+    voxel ``j``'s entries from ``offsets[j]``, in pixel order (not sorted by column)."""
     n_pix, m = w.shape[0], x.shape[0]
     for j in prange(m):
         i = offsets[j]

@@ -486,14 +486,14 @@ def build_linear_transpose(geom: TransportGeometry) -> sp.csr_matrix:
     so the transpose pass over P is not needed: on the validation tilted scene (26.7 M non-zeros)
     0.16 s against 0.38 s. A row's entries are in pixel order, not sorted by column (the product
     does not need it; measured 13.1 against 12.6 ms per adjoint)."""
-    from nlospipe.transport.kernels import linear_csr_t_counts, linear_csr_t_fill
+    from nlospipe.transport.kernels import linear_csr_t_fill, linear_tap_counts
 
     if geom.kernel != "linear":
         raise ValueError(f"build_linear_transpose: the {geom.kernel!r} kernel has no compiled transpose")
     pre = _Precomputed(geom)
     n_rows, n_cols = geom.n_pixels * geom.n_bins, geom.grid.size
     args = _linear_args(pre)
-    counts = linear_csr_t_counts(*args)
+    counts = linear_tap_counts(*args, True)
     nnz = int(counts.sum())
     if nnz > _INT32_MAX or n_rows > _INT32_MAX:
         raise ValueError(f"P^T with {nnz} non-zeros and {n_rows} columns does not fit int32 indices")
@@ -515,11 +515,11 @@ def _build_linear_csr(pre: _Precomputed, n_rows: int, n_cols: int, progress) -> 
     """The linear-kernel ``P`` built by compiled loops (:func:`nlospipe.transport.kernels.linear_csr_fill`):
     the same entries as the chunked numpy path (``chunk_pixels`` given), counted, then written in
     place, in parallel over pixels, with no temporary per-chunk arrays."""
-    from nlospipe.transport.kernels import linear_csr_counts, linear_csr_fill
+    from nlospipe.transport.kernels import linear_csr_fill, linear_tap_counts
 
     geom = pre.geom
     args = _linear_args(pre)
-    counts = linear_csr_counts(*args)
+    counts = linear_tap_counts(*args, False)
     nnz = int(counts.sum())
     if nnz > _INT32_MAX:
         raise ValueError(f"P has {nnz} non-zeros (int32 overflow); use fewer pixels/voxels, a narrower time "
