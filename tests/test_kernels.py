@@ -193,20 +193,30 @@ def test_sparse_transport_dot_test_and_dtype():
     assert op.H.forward(y).dtype == np.float32
 
 
-def test_transpose_in_row_order_matches_scipy():
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("rows", [40, 3])
+def test_transpose_in_row_order_matches_scipy(threads, rows):
+    """Serial and in parallel blocks; 3 rows with 2 empty: more blocks than rows holding entries."""
     from nlospipe.transport.kernels import transpose_in_row_order
 
     rng = np.random.default_rng(11)
-    m = random_csr(rng, 40, 25, 0.2, 0.3)
-    order = rng.permutation(40)
-    got = transpose_in_row_order(m, order)
+    m = random_csr(rng, rows, 25, 0.2, 0.3)
+    if rows == 3:
+        m = sp.csr_matrix(np.vstack([np.zeros(25), m.toarray()[0], np.zeros(25)]).astype(np.float32))
+    order = rng.permutation(rows)
+    before = numba.get_num_threads()
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    try:
+        got = transpose_in_row_order(m, order)
+    finally:
+        numba.set_num_threads(before)
     want = m[order].T.tocsr()
     want.sort_indices()
-    assert got.shape == (25, 40) and got.has_sorted_indices
+    assert got.shape == (25, rows) and got.has_sorted_indices
     np.testing.assert_array_equal(got.indptr, want.indptr)
     np.testing.assert_array_equal(got.indices, want.indices)
     np.testing.assert_array_equal(got.data, want.data)
-    with pytest.raises(ValueError, match="order has 39 entries"):
+    with pytest.raises(ValueError, match=f"order has {rows - 1} entries"):
         transpose_in_row_order(m, order[:-1])
 
 

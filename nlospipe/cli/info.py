@@ -56,6 +56,16 @@ def info(
         console.print(f"  convergence: {convergence.get('solver')}, {convergence.get('iterations')} iterations, "
                       f"{'converged' if convergence.get('converged') else 'stopped at its iteration limit'}, "
                       f"relative data residual {convergence.get('relative_residual', float('nan')):.3f}")
+    model_info = (record.get("metadata") or {}).get("model")
+    if isinstance(model_info, dict) and model_info.get("noise_model"):
+        console.print(f"  noise model: {model_info['noise_model']}")
+    orientation = model_info.get("orientation") if isinstance(model_info, dict) else None
+    if isinstance(orientation, dict):
+        console.print(f"  orientation pass: {orientation.get('sloped_columns')} columns tilted (mean |dz/dx| "
+                      f"{orientation.get('mean_abs_slope_x', float('nan')):.2f}, |dz/dy| "
+                      f"{orientation.get('mean_abs_slope_y', float('nan')):.2f}), facets of "
+                      f"{orientation.get('facet_samples')} x {orientation.get('facet_samples')} samples; the "
+                      f"convergence above is the solve on facets")
     for key, value in (record.get("metadata") or {}).items():
         if key == "convergence":
             continue

@@ -14,7 +14,7 @@ data sees (zero columns) stay zero.
 
 FISTA (Beck and Teboulle 2009) with step ``1 / L``, ``L = ||A D^{-1} R||^2`` from the power method
 (with a 2 % margin, the power method's estimate being a lower bound; started on the support,
-since ``A >= 0``), and adaptive restart
+near the top singular vector where ``A >= 0``), and adaptive restart
 (O'Donoghue and Candes 2015: the momentum is reset when the step goes against the gradient), so
 the iteration is monotone in practice. Stops when ``||w_k - w_{k-1}|| <= tol ||w_k||`` or after
 ``max_iter`` iterations.
@@ -67,7 +67,8 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
     iteration: ``objective`` = ``0.5 ||A y - b||^2`` on the normalised data and ``primal_residual`` =
     ``||A y - b|| / ||b||`` at the point the gradient was taken (the extrapolated ``y``: no extra
     product per iteration), ``dual_residual`` = the relative change of ``w``. ``column_norms`` are the
-    caller's ``||A e_j||`` (``reconstruct`` passes P's, which equal A's up to the time model)."""
+    caller's ``||A e_j||`` (``reconstruct`` passes those of ``W P``, the noise-weighted P, which equal
+    A's up to the time model and the zeros of empty patches)."""
     data = np.asarray(data, np.float32)
     if not np.all(np.isfinite(data)):
         raise ValueError("solve_nnls: data contains NaN or inf; mask those samples first")
@@ -86,8 +87,8 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
     normalised = Compose([data_op, Multiply(shape, to_v)])  # w -> A (to_v * w)
     forward, adjoint = normalised.forward, normalised.adjoint
 
-    # A >= 0 here (P, row weights, column scales): start the power method on the support, near the
-    # Perron vector
+    # for A >= 0 (P with row weights and column scales: transient input) a start on the support is
+    # near the Perron vector; for other A (C P) it is still a valid start, only not a privileged one
     lipschitz = 1.02 * operator_norm_squared(normalised, iterations=30, tol=1e-4, start=support.astype(np.float32))
     result.operator_norm = float(np.sqrt(lipschitz))
     result.data_scale = scale

@@ -53,15 +53,22 @@ FLOOR_RELATIVE = 0.05
 """Variance floor as a fraction of the strongest expected signal (measured: 0.02-0.2 alike)."""
 
 
+def time_resolved(transient_input: bool, time_model: str, depth_substeps: int) -> bool:
+    """Whether the input is a time-resolved transient, the data the ``auto`` noise weights and
+    orientation pass (:mod:`nlospipe.stages.orientation`) are for: transient input, time model
+    ``none``, depth sampled finer than the voxel edge (``depth_substeps > 1``, as for the NNLS
+    solver and the data support)."""
+    return transient_input and time_model == "none" and depth_substeps > 1
+
+
 def resolve_noise_model(name: str, time_model: str, transient_input: bool, depth_substeps: int) -> str:
-    """The noise model ``name`` stands for: ``auto`` is ``poisson`` for time-resolved transients
-    (transient input, time model ``none``, depth sampled finer than the voxel edge:
-    ``depth_substeps > 1``, as for the NNLS solver and the data support), else ``uniform``."""
+    """The noise model ``name`` stands for: ``auto`` is ``poisson`` for :func:`time_resolved` input,
+    else ``uniform``."""
     if name not in NOISE_MODELS:
         raise ValueError(f"noise model must be one of {', '.join(NOISE_MODELS)}, got {name!r}")
     if name != "auto":
         return name
-    return "poisson" if transient_input and time_model == "none" and depth_substeps > 1 else "uniform"
+    return "poisson" if time_resolved(transient_input, time_model, depth_substeps) else "uniform"
 
 
 def poisson_weights(data: np.ndarray, smooth_bins: float = SMOOTH_BINS,

@@ -19,8 +19,10 @@ Why: with point voxels the 35-degree board of the validation set came out as two
 the wall, 5.2 cm too near it, with its middle missing. The facet model knows that a tilted
 surface spans depths across one column and sends its light unevenly towards the wall. Measured
 on the four validation renders (one pass, ``S = 2``; docs/reconstruct.md): tilted went from
-0.65 / 0.135 (recall at 10 cm / false positives) to 0.81 / 0.114, with the signed median depth
-error -5.2 to -3.0 cm. The other scenes changed by a few columns. The window, jump and clip were
+0.65 / 0.135 (recall at 10 cm / false positives) to 0.79 / 0.090, with the signed median depth
+error -5.2 to -3.0 cm. Boards and letters gained recall (0.87 to 0.93, 0.94 to 0.96) and false
+positives (0.075 to 0.097, 0.118 to 0.138); sphere 0.78 / 0.017 became 0.80 / 0.019. A pass
+where no column has a slope is skipped (it would only add the facets' cosines and samples). The window, jump and clip were
 chosen on the same renders (a 5 x 5 window with a 15 cm jump left tilted unchanged), so those
 numbers are not an independent test of these constants.
 """
@@ -82,18 +84,23 @@ def voxel_slopes(gx: np.ndarray, gy: np.ndarray, grid: VoxelGrid, active: np.nda
     return np.stack([gx[iy, ix], gy[iy, ix]], axis=1)
 
 
-def resolve_orientation(mode: str, solver: str, time_model: str, kernel: str, operator: str) -> bool:
-    """Whether the orientation pass runs: ``on``/``off`` as given (``on`` needs the sparse operator
-    with the linear kernel); ``auto`` where the NNLS solver fits a time-resolved transient (time
-    model ``none``) with the sparse linear-kernel operator."""
+def resolve_orientation(mode: str, solver: str, plain_transport: bool, time_resolved: bool, kernel: str,
+                        operator: str, coarse_to_fine: bool = False) -> bool:
+    """Whether the orientation pass runs. ``off``: no. ``on``: yes; it needs the sparse operator with
+    the linear kernel, a data term that is ``P`` itself (``plain_transport``: transient input with
+    time model ``none``) and no coarse-to-fine stage. ``auto``: where all of that holds, the input
+    is time-resolved (:func:`nlospipe.stages.noise_weights.time_resolved`, as for the noise weights)
+    and the solver is NNLS."""
     if mode not in ORIENTATION_MODES:
         raise ValueError(f"orientation must be one of {', '.join(ORIENTATION_MODES)}, got {mode!r}")
-    possible = kernel == "linear" and operator == "sparse" and time_model == "none"
+    possible = kernel == "linear" and operator == "sparse" and plain_transport and not coarse_to_fine
     if mode == "on" and not possible:
-        raise ValueError("the orientation pass needs the sparse operator with the linear kernel on a transient "
-                         f"whose time model is none (got {operator}, {kernel}, time model {time_model})")
+        raise ValueError("the orientation pass needs the sparse operator with the linear kernel, a transient whose "
+                         f"time model is none and no coarse-to-fine stage (got {operator}, {kernel}"
+                         f"{', a data term other than P' if not plain_transport else ''}"
+                         f"{', coarse-to-fine' if coarse_to_fine else ''})")
     if mode == "auto":
-        return possible and solver == "nnls"
+        return possible and time_resolved and solver == "nnls"
     return mode == "on"
 
 

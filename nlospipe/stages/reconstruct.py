@@ -480,8 +480,9 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         data_op = Compose([Multiply(data_op.oshape, empty), data_op])
         data = data * weights[:, None]
         data_weights = empty if row_weights is None else empty * row_weights
-    # the solvers' column normalisation and L1 weights follow the weighted data term (with a time
-    # blur between W and P, the norms of W P stand in for those of W B P)
+    # the solvers' column normalisation and L1 weights follow the noise weights of the data term
+    # (not the zeros of empty patches, as before them; with a time blur between W and P, the norms
+    # of W P stand in for those of W B P)
     plain = correlation is None and info.get("time_model") == "none"
     return Problem(rig, grid, data_op, data.astype(np.float32), patches, inputs, info,
                    model.column_norms(p_op, row_weights=row_weights), geom, row_weights, data_weights, plain)
@@ -582,27 +583,37 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
     (:func:`oriented_problem`). Returns ``(problem, result, method)``: the problem of the last solve
     (its ``info["orientation"]`` records the pass)."""
     method = choose_solver(settings.solver, problem.info["depth_substeps"])
+    resolved = noise_weights.time_resolved(problem.weighted_transport, problem.info.get("time_model", "capture"),
+                                           problem.info["depth_substeps"])
     try:
-        orient = orientation.resolve_orientation(settings.orientation, method, problem.info.get("time_model", "capture"),
-                                                 settings.kernel, settings.operator)
+        orient = orientation.resolve_orientation(settings.orientation, method, problem.weighted_transport, resolved,
+                                                 settings.kernel, settings.operator, coarse is not None)
     except ValueError as exc:
         raise SettingsError(f"--orientation on: {exc}") from exc
-    if orient and (coarse is not None or not problem.weighted_transport):
-        raise SettingsError("--orientation on cannot be combined with coarse-to-fine (use --coarse-to-fine 1)")
     result = _solve(method, problem, solver, nnls, coarse, progress)
-    if orient:
-        problem, record = oriented_problem(problem, result.volume, progress)
-        result = _solve(method, problem, solver, nnls, coarse, progress, " on facets")
-        problem.info["orientation"] = record.to_dict()
-        progress.note(f"orientation pass: {record.sloped_columns} columns tilted (mean |dz/dx| "
-                      f"{record.mean_abs_slope_x:.2f}, |dz/dy| {record.mean_abs_slope_y:.2f}), solved again on facets")
+    if not orient:
+        return problem, result, method
+    first = {"iterations": len(result.history), "relative_residual": relative_residual(problem, result.volume)}
+    oriented = oriented_problem(problem, result.volume, progress)
+    if oriented is None:
+        progress.note("orientation pass: no column of the first solve is tilted; its volume is kept")
+        problem.info["orientation"] = {"skipped": "no tilted column", "first_solve": first}
+        return problem, result, method
+    problem, record = oriented
+    result = _solve(method, problem, solver, nnls, coarse, progress, " on facets")
+    problem.info["orientation"] = record.to_dict() | {"first_solve": first}
+    progress.note(f"orientation pass: {record.sloped_columns} columns tilted (mean |dz/dx| "
+                  f"{record.mean_abs_slope_x:.2f}, |dz/dy| {record.mean_abs_slope_y:.2f}), solved again on facets")
     return problem, result, method
 
 
-def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET) -> tuple[Problem, orientation.OrientationRecord]:
+def oriented_problem(problem: Problem, volume: np.ndarray,
+                     progress=QUIET) -> tuple[Problem, orientation.OrientationRecord] | None:
     """``problem`` with ``P`` rebuilt as facets tilted like the surface in ``volume``
-    (:mod:`nlospipe.stages.orientation`), read with the default detection of the input's units.
-    The data, the noise weights and the active voxels stay; the column norms are the new P's."""
+    (:mod:`nlospipe.stages.orientation`), read with the default detection of the input's units;
+    None when no column is tilted by more than :data:`nlospipe.stages.orientation.TILTED_SLOPE`.
+    The data, the weights and the active voxels stay; the column norms are the new P's, weighted
+    like the first P's (by the noise weights, as :func:`load_problem` does)."""
     from nlospipe.stages.surface import default_detection, surface_maps
     from nlospipe.transport.facets import FACET_SAMPLES, build_facet_sparse
     from nlospipe.transport.operator import SparseTransport
@@ -613,16 +624,17 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET) -> tu
     threshold, relative = default_detection(bool(problem.inputs[0].metadata.get("calibrated_units", True)))
     maps = surface_maps(volume, problem.grid, threshold, relative)
     gx, gy = orientation.surface_slopes(maps, problem.grid)
+    sloped = np.maximum(np.abs(gx), np.abs(gy)) > orientation.TILTED_SLOPE
+    if not sloped.any():
+        return None
     geom = problem.geometry
     slopes = orientation.voxel_slopes(gx, gy, problem.grid, geom.active_indices())
     with progress.task("building P of facets", total=1) as advance:
         p_op = SparseTransport(build_facet_sparse(geom, slopes, FACET_SAMPLES), oshape=geom.oshape, ishape=geom.ishape)
         advance(1)
     data_op = p_op if problem.data_weights is None else Compose([Multiply(p_op.oshape, problem.data_weights), p_op])
-    sloped = np.maximum(np.abs(gx), np.abs(gy)) > orientation.TILTED_SLOPE
-    record = orientation.OrientationRecord(
-        int(sloped.sum()), float(np.abs(gx[sloped]).mean()) if sloped.any() else 0.0,
-        float(np.abs(gy[sloped]).mean()) if sloped.any() else 0.0, FACET_SAMPLES, time.perf_counter() - t0)
+    record = orientation.OrientationRecord(int(sloped.sum()), float(np.abs(gx[sloped]).mean()),
+                                           float(np.abs(gy[sloped]).mean()), FACET_SAMPLES, time.perf_counter() - t0)
     info = dict(problem.info)
     info["operator"] = {**info.get("operator", {}), "facet_nnz": int(p_op.matrix.nnz)}
     return replace(problem, data_op=data_op, column_norms=model.column_norms(p_op, row_weights=problem.row_weights),

@@ -154,7 +154,7 @@ def _run_config(args) -> dict:
             "seconds_total": t_model + t_solve, "iterations": iterations,
             "relative_residual": relative_residual(problem, volume) if method != "fbp" else None,
             "depth_substeps": problem.info["depth_substeps"], "pixel_bin": problem.info["pixel_bin"],
-            "operator_nnz": problem.info["operator"].get("nnz"),
+            "operator_nnz": problem.info["operator"].get("facet_nnz", problem.info["operator"].get("nnz")),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "metrics": metrics}
 
 

@@ -39,7 +39,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit, prange
 
-from nlospipe.transport.kernels import _INT32_MAX
+from nlospipe.transport.kernels import _INT32_MAX, _LAUNCH_LOCK
 from nlospipe.transport.operator import TransportGeometry
 
 FACET_SAMPLES = 2
@@ -158,14 +158,16 @@ def build_facet_sparse(geom: TransportGeometry, slopes: np.ndarray, samples: int
             1.0 / geom.c_light, float(geom.bins.start_ns), float(geom.bins.step_ns), int(geom.n_bins), float(dx),
             float(dy), int(samples), scale)
     row_counts = np.zeros(n_rows, np.int64)
-    _facet_row_counts(*args, row_counts)
+    with _LAUNCH_LOCK:
+        _facet_row_counts(*args, row_counts)
     indptr = np.concatenate([[0], np.cumsum(row_counts)]).astype(np.int64)
     nnz = int(indptr[-1])
     if nnz > _INT32_MAX:
         raise ValueError(f"the facet P has {nnz} non-zeros (int32 overflow); use fewer voxels or patches")
     indices = np.empty(nnz, np.int32)
     data = np.empty(nnz, np.float32)
-    _facet_fill(*args, cols.astype(np.int64), indptr, indices, data)
+    with _LAUNCH_LOCK:
+        _facet_fill(*args, cols.astype(np.int64), indptr, indices, data)
     mat = sp.csr_matrix((data, indices, indptr.astype(np.int32)), shape=(n_rows, n_cols), copy=False)
     mat.has_sorted_indices = True
     return mat

@@ -382,8 +382,9 @@ def transpose_in_row_order(matrix: sp.csr_matrix, order: np.ndarray) -> sp.csr_m
     columns of equal non-zeros (one per numba thread): each block counts its entries per column,
     the counts give every block its own slots in each output row, and the blocks fill them. The
     column indices of every output row come out sorted. Beyond the output (``nnz (4 + 4) +
-    (C + 1) 4`` bytes for float32 values and int32 indices) it keeps two ``(threads, C)`` int64
-    tables. On the 50 M non-zeros of the validation tilted scene's facet P: 1.58 s serial.
+    (C + 1) 4`` bytes for float32 values and int32 indices) it keeps a few ``(threads, C)`` int64
+    tables (counts and cursors). On the 50 M non-zeros of the validation tilted scene's facet P:
+    0.92 s on 2 threads, against 1.58 s for the serial version it replaced.
     ``order`` must be a permutation of ``0 .. R-1`` (not checked beyond its length).
     """
     n_rows, n_cols = matrix.shape

@@ -55,7 +55,7 @@ from scipy.special import erf
 
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.solvers.linop import Linop, MatrixLinop
-from nlospipe.transport.kernels import CsrKernel, transpose_in_row_order
+from nlospipe.transport.kernels import _LAUNCH_LOCK, CsrKernel, transpose_in_row_order
 
 
 KERNELS = ("linear", "gaussian")
@@ -493,19 +493,21 @@ def build_linear_transpose(geom: TransportGeometry) -> sp.csr_matrix:
     pre = _Precomputed(geom)
     n_rows, n_cols = geom.n_pixels * geom.n_bins, geom.grid.size
     args = _linear_args(pre)
-    counts = linear_tap_counts(*args, True)
+    if not np.all(np.diff(pre.cols) > 0):  # the rows are filled in the order of pre.cols
+        raise AssertionError("build_linear_transpose: active voxels must be in increasing order")
+    with _LAUNCH_LOCK:
+        counts = linear_tap_counts(*args, True)
     nnz = int(counts.sum())
     if nnz > _INT32_MAX or n_rows > _INT32_MAX:
         raise ValueError(f"P^T with {nnz} non-zeros and {n_rows} columns does not fit int32 indices")
     offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     indices = np.empty(nnz, np.int32)
     data = np.empty(nnz, np.float32)
-    linear_csr_t_fill(*args, offsets, indices, data)
+    with _LAUNCH_LOCK:
+        linear_csr_t_fill(*args, offsets, indices, data)
     row_counts = np.zeros(n_cols, np.int64)
     row_counts[pre.cols] = counts
     indptr = np.concatenate([[0], np.cumsum(row_counts)]).astype(np.int32)
-    if not np.all(np.diff(pre.cols) > 0):  # the rows were filled in the order of pre.cols
-        raise AssertionError("build_linear_transpose: active voxels must be in increasing order")
     mat = sp.csr_matrix((data, indices, indptr), shape=(n_cols, n_rows), copy=False)
     mat.has_sorted_indices = False
     return mat
@@ -519,7 +521,8 @@ def _build_linear_csr(pre: _Precomputed, n_rows: int, n_cols: int, progress) -> 
 
     geom = pre.geom
     args = _linear_args(pre)
-    counts = linear_tap_counts(*args, False)
+    with _LAUNCH_LOCK:
+        counts = linear_tap_counts(*args, False)
     nnz = int(counts.sum())
     if nnz > _INT32_MAX:
         raise ValueError(f"P has {nnz} non-zeros (int32 overflow); use fewer pixels/voxels, a narrower time "
@@ -528,7 +531,8 @@ def _build_linear_csr(pre: _Precomputed, n_rows: int, n_cols: int, progress) -> 
     indptr = np.zeros(n_rows + 1, np.int64)
     indices = np.empty(nnz, np.int32)
     data = np.empty(nnz, np.float32)
-    linear_csr_fill(*args, pre.cols.astype(np.int64), offsets, indptr, indices, data)
+    with _LAUNCH_LOCK:
+        linear_csr_fill(*args, pre.cols.astype(np.int64), offsets, indptr, indices, data)
     if progress is not None:
         progress(geom.n_pixels, geom.n_pixels)
     mat = sp.csr_matrix((data, indices, indptr.astype(np.int32)), shape=(n_rows, n_cols), copy=False)
@@ -554,7 +558,7 @@ class SparseTransport(MatrixLinop):
     matrix_t
         ``P^T`` in bin-major order when the caller has it (:func:`build_linear_transpose`); else it
         is formed from ``matrix`` (:func:`bin_major_transpose`). Built directly for a geometry with
-        the linear kernel.
+        the linear kernel when ``chunk_pixels`` is None (P from the compiled loops too).
 
     Forward and adjoint run :class:`~nlospipe.transport.kernels.CsrKernel` (numba, all
     threads, float32 accumulation) on ``matrix`` and on the CSR matrix of its transpose, the
@@ -567,8 +571,8 @@ class SparseTransport(MatrixLinop):
             self.geom = geom_or_matrix
             matrix = build_sparse(geom_or_matrix, chunk_pixels=chunk_pixels, progress=progress)
             oshape, ishape = geom_or_matrix.oshape, geom_or_matrix.ishape
-            if geom_or_matrix.kernel == "linear" and matrix_t is None:
-                matrix_t = build_linear_transpose(geom_or_matrix)
+            if geom_or_matrix.kernel == "linear" and chunk_pixels is None and matrix_t is None:
+                matrix_t = build_linear_transpose(geom_or_matrix)  # the same taps as the compiled P
         else:
             self.geom = None
             matrix = sp.csr_matrix(geom_or_matrix)

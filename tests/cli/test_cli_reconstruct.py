@@ -262,3 +262,26 @@ def test_render_refuses_a_negative_threshold_and_warns_when_nothing_is_detected(
     assert 0 < convergence["relative_residual"] < 1
     code, out = run("info", volume, "--quick")
     assert code == 0 and "convergence: admm" in out
+
+
+def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path):
+    """--orientation on (here on the small rig's exact transient, where auto leaves it off): the
+    volume records the pass and the noise model, and info shows both; it is refused where facets
+    cannot be built."""
+    folder, paths = stores
+    volume = tmp_path / "v.zarr"
+    code, out = run("reconstruct", paths["tilted"], "-o", volume, "--solver", "nnls", "--orientation", "on",
+                    "--noise-model", "poisson", "--max-iter", "10")
+    assert code == 0, out
+    assert "orientation pass:" in out
+    model_info = open_store(volume).metadata["model"]
+    assert model_info["noise_model"] == "poisson"
+    assert model_info["orientation"]["facet_samples"] == 2 and model_info["operator"]["facet_nnz"] > 0
+    code, out = run("info", volume, "--quick")
+    assert code == 0 and "noise model: poisson" in out and "orientation pass:" in out
+    code, out = run("reconstruct", paths["tilted"], "-o", tmp_path / "p.zarr", "--solver", "nnls", "--orientation",
+                    "on", "--operator", "procedural")
+    assert code == 1 and "--orientation on" in out and "sparse operator" in out
+    assert not (tmp_path / "p.zarr").exists()
+    code, out = run("reconstruct", paths["tilted"], "-o", tmp_path / "q.zarr", "--orientation", "sometimes")
+    assert code == 1 and "orientation must be one of auto, on, off" in out

@@ -36,13 +36,14 @@ def test_another_surface_beyond_the_jump_is_not_part_of_the_plane():
     np.testing.assert_allclose(gx, 0.0, atol=1e-12)
 
 
-def test_lone_columns_get_no_slope_and_slopes_are_clipped():
+def test_lone_columns_get_no_slope_and_steep_slopes_are_clipped():
     depth = np.full((20, 20), np.nan)
     depth[5, 5] = 2.0
-    depth[10:14, 0:20] = 1.6 + 3.0 * np.arange(20)[None, :] * 0.05 % 0.3  # steep saw teeth within 0.4 m
+    depth[10:14, 8:12] = 1.6 + 3.0 * np.arange(8, 12)[None, :] * 0.05   # dz/dx = 3, steps of 15 cm
     gx, gy = surface_slopes(_maps(depth), GRID)
     assert gx[5, 5] == 0 and gy[5, 5] == 0
-    assert np.abs(gx).max() <= 1.5 and np.abs(gy).max() <= 1.5
+    np.testing.assert_allclose(gx[10:14, 8:12], 1.5)
+    np.testing.assert_allclose(gy[10:14, 8:12], 0.0, atol=1e-9)
 
 
 def test_every_voxel_takes_its_columns_slope():
@@ -52,21 +53,28 @@ def test_every_voxel_takes_its_columns_slope():
     np.testing.assert_array_equal(voxel_slopes(gx, gy, GRID, active), [[0.5, -0.2], [0.5, -0.2], [0, 0]])
 
 
-@pytest.mark.parametrize(("mode", "solver", "time_model", "kernel", "operator", "expected"), [
-    ("auto", "nnls", "none", "linear", "sparse", True),
-    ("auto", "admm", "none", "linear", "sparse", False),
-    ("auto", "nnls", "blur", "linear", "sparse", False),
-    ("auto", "nnls", "none", "gaussian", "sparse", False),
-    ("auto", "nnls", "none", "linear", "procedural", False),
-    ("on", "admm", "none", "linear", "sparse", True),
-    ("off", "nnls", "none", "linear", "sparse", False),
+@pytest.mark.parametrize(("mode", "solver", "plain", "resolved", "kernel", "operator", "coarse", "expected"), [
+    ("auto", "nnls", True, True, "linear", "sparse", False, True),
+    ("auto", "admm", True, True, "linear", "sparse", False, False),
+    ("auto", "nnls", True, False, "linear", "sparse", False, False),     # e.g. the simulator's PMD-rate transients
+    ("auto", "nnls", False, False, "linear", "sparse", False, False),    # a capture, or a time model after P
+    ("auto", "nnls", True, True, "gaussian", "sparse", False, False),
+    ("auto", "nnls", True, True, "linear", "procedural", False, False),
+    ("auto", "nnls", True, True, "linear", "sparse", True, False),       # after a coarse-to-fine stage
+    ("on", "admm", True, False, "linear", "sparse", False, True),
+    ("off", "nnls", True, True, "linear", "sparse", False, False),
 ])
-def test_when_the_pass_runs(mode, solver, time_model, kernel, operator, expected):
-    assert resolve_orientation(mode, solver, time_model, kernel, operator) is expected
+def test_when_the_pass_runs(mode, solver, plain, resolved, kernel, operator, coarse, expected):
+    assert resolve_orientation(mode, solver, plain, resolved, kernel, operator, coarse) is expected
 
 
-def test_on_is_refused_where_facets_cannot_be_built():
+@pytest.mark.parametrize(("plain", "operator", "coarse"), [(False, "sparse", False), (True, "procedural", False),
+                                                          (True, "sparse", True)])
+def test_on_is_refused_where_facets_cannot_be_built(plain, operator, coarse):
     with pytest.raises(ValueError, match="sparse operator with the linear kernel"):
-        resolve_orientation("on", "nnls", "capture", "linear", "sparse")
+        resolve_orientation("on", "nnls", plain, True, "linear", operator, coarse)
+
+
+def test_an_unknown_mode_is_refused():
     with pytest.raises(ValueError, match="auto, on, off"):
-        resolve_orientation("sometimes", "nnls", "none", "linear", "sparse")
+        resolve_orientation("sometimes", "nnls", True, True, "linear", "sparse")
