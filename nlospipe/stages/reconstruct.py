@@ -576,6 +576,11 @@ def _solve(method: str, problem: Problem, solver: ADMMSettings, nnls: NNLSSettin
                           column_norm_max=None if coarse is None else coarse.column_norm_max)
 
 
+FACET_NNZ_BOUND = 2.5
+"""The facet P's non-zeros over the point P's, at most (measured 1.76-1.90 on the validation renders:
+a facet's samples reach a bin or two more than its centre). Sizes the memory check of the pass."""
+
+
 def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMSettings = ADMMSettings(),
                   nnls: NNLSSettings = NNLSSettings(), coarse: CoarseStage | None = None, progress=QUIET):
     """Solve with the solver :func:`choose_solver` picks, then, where ``settings.orientation`` resolves
@@ -594,6 +599,13 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
     if not orient:
         return problem, result, method
     first = {"iterations": len(result.history), "relative_residual": relative_residual(problem, result.volume)}
+    point_nnz = problem.info.get("operator", {}).get("nnz")
+    need_gb = 2 * FACET_NNZ_BOUND * 8 * point_nnz / 1e9 if point_nnz else 0.0
+    if need_gb > settings.max_memory_gb:
+        progress.note(f"orientation pass skipped: its P of facets would need about {need_gb:.1f} GB (with its "
+                      f"transpose), above --max-memory {settings.max_memory_gb:g} GB; the first solve's volume is kept")
+        problem.info["orientation"] = {"skipped": f"needs about {need_gb:.1f} GB", "first_solve": first}
+        return problem, result, method
     oriented = oriented_problem(problem, result.volume, progress)
     if oriented is None:
         progress.note("orientation pass: no column of the first solve is tilted; its volume is kept")

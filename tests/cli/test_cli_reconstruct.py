@@ -285,3 +285,12 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     assert not (tmp_path / "p.zarr").exists()
     code, out = run("reconstruct", paths["tilted"], "-o", tmp_path / "q.zarr", "--orientation", "sometimes")
     assert code == 1 and "orientation must be one of auto, on, off" in out
+    # a P of facets above --max-memory is not built: the first solve is kept, and the store says why.
+    # The limit lies between what the point P needs (2 x 8 bytes per non-zero, with its transpose)
+    # and the facet P's bound (2.5 times that)
+    point_nnz = model_info["operator"]["nnz"]
+    small = tmp_path / "m.zarr"
+    code, out = run("reconstruct", paths["tilted"], "-o", small, "--solver", "nnls", "--orientation", "on",
+                    "--max-iter", "5", "--max-memory", f"{30 * point_nnz / 1e9:.9f}")
+    assert code == 0 and "orientation pass skipped" in out
+    assert "GB" in open_store(small).metadata["model"]["orientation"]["skipped"]
