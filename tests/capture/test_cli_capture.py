@@ -4,23 +4,13 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
+from cli_runner import REPO as ROOT
+from cli_runner import SMALL_RIG as SMALL
+from cli_runner import invoke
 
-from nlospipe.cli import app
 from nlospipe.stores.store import open_store
-
-ROOT = Path(__file__).resolve().parents[2]
-SMALL = ROOT / "calib" / "rigs" / "small.toml"
-runner = CliRunner()
-
-
-def invoke(*args):
-    result = runner.invoke(app, [str(a) for a in args])
-    result.text = " ".join(result.output.split())
-    return result
 
 
 def test_contract_capture_then_resume_then_info(tmp_path):
