@@ -57,7 +57,7 @@ def reconstruct(
     nonnegative: bool = typer.Option(True, "--nonnegative/--signed", metavar="", help="constrain v >= 0"),
     rounds: int = typer.Option(3, "--irl1-rounds", help="IRL1 re-weighting rounds (paper: 3)"),
     max_iter: int = typer.Option(None, "--max-iter", help="iterations at most: ADMM per IRL1 round (default 30), "
-                                 "NNLS in all (default 60)"),
+                                 "NNLS per solve (default 60; --facet-iter for the orientation pass)"),
     precondition: bool = typer.Option(False, "--precondition/--no-precondition", metavar="", help="solve for the column-normalised "
                                       "volume w = ||P e_j|| v / max ||P e_j|| (Jacobi preconditioning; see docs/reconstruct.md)"),
     variant: str = typer.Option("exact", "--variant", help="exact (standard ADMM v-step, default) or linearized (paper Alg. 1)"),
@@ -78,7 +78,10 @@ def reconstruct(
     orientation: str = typer.Option("auto", "--orientation", help="solve once more with every voxel a facet tilted "
                                     "like the surface the first solve found (slopes from its depth map): on, off, or "
                                     "auto (on where NNLS fits a time-resolved transient with the sparse linear "
-                                    "operator; about twice the time; docs/reconstruct.md)"),
+                                    "operator). The second solve models only the voxels within 15 cm in depth of "
+                                    "the first surface (docs/reconstruct.md)"),
+    facet_iter: int = typer.Option(None, "--facet-iter", help="NNLS iterations at most in the orientation pass's "
+                                   "solve on facets (default 200; --max-iter sets the first solve's)"),
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
@@ -103,7 +106,8 @@ def reconstruct(
         raise SettingsError("--pixel-bin must be 0 (auto) or positive")
     solver = ADMMSettings()
     changes = {k: v for k, v in (("tv_weight", tv_weight), ("l1_weight", l1_weight), ("max_iter", max_iter)) if v is not None}
-    nnls_changes = {k: v for k, v in (("l1_weight", l1_weight), ("max_iter", max_iter)) if v is not None}
+    nnls_changes = {k: v for k, v in (("l1_weight", l1_weight), ("max_iter", max_iter), ("facet_max_iter", facet_iter))
+                    if v is not None}
     if solver_name != "nnls" and l1_weight is not None and l1_weight > 1:
         nnls_changes.pop("l1_weight")  # an ADMM weight; --solver auto would give NNLS its default
     try:
@@ -111,7 +115,8 @@ def reconstruct(
                          variant=variant, precondition=precondition, **changes)
         nnls = NNLSSettings(**nnls_changes)
     except ValueError as exc:
-        raise SettingsError(with_flag_names(str(exc), {"max_iter": "--max-iter", "l1_weight": "--l1", "tv_weight": "--tv",
+        raise SettingsError(with_flag_names(str(exc), {"max_iter": "--max-iter", "facet_max_iter": "--facet-iter",
+                                                       "l1_weight": "--l1", "tv_weight": "--tv",
                                                        "irl1_rounds": "--irl1-rounds", "variant": "--variant"})) from exc
     if not 0 <= whiten < float("inf"):  # also refuses NaN
         raise SettingsError(f"--whiten must be a finite number >= 0, got {whiten}")

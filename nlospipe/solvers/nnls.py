@@ -45,16 +45,23 @@ from nlospipe.strict import field_spec
 
 @dataclass(frozen=True, kw_only=True)
 class NNLSSettings:
-    """``max_iter`` iterations at most, ``tol`` relative change at which to stop, ``l1_weight`` theta
-    relative to the weight at which the empty volume is optimal (0: plain NNLS)."""
+    """``max_iter`` iterations at most (``facet_max_iter`` in the solve on facets of the orientation
+    pass, :func:`nlospipe.stages.reconstruct.solve_problem`), ``tol`` relative change at which to
+    stop, ``l1_weight`` theta relative to the weight at which the empty volume is optimal (0: plain
+    NNLS)."""
 
     max_iter: int = field_spec(60, lo=1, hi=100000, doc="iterations at most (60: measured, docs/reconstruct.md)")
+    facet_max_iter: int = field_spec(200, lo=1, hi=100000,
+                                     doc="iterations at most in the orientation pass's solve on facets "
+                                         "(200: measured, docs/reconstruct.md)")
     tol: float = field_spec(1e-3, lo=0.0, hi=1.0, doc="relative change of w at which to stop")
     l1_weight: float = field_spec(0.0, lo=0.0, hi=1.0, doc="L1 weight on the column-normalised volume, relative")
 
     def __post_init__(self):
-        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
-            raise ValueError(f"max_iter must be a positive integer, got {self.max_iter!r}")
+        for name in ("max_iter", "facet_max_iter"):
+            value = getattr(self, name)
+            if not (isinstance(value, int) and value >= 1):
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if not (0.0 <= self.tol < 1.0):
             raise ValueError(f"tol must be in [0, 1), got {self.tol!r}")
         if not (0.0 <= self.l1_weight <= 1.0):

@@ -12,8 +12,11 @@ slope is the surface's own and not the step to another object), the least-square
 fitted where at least :data:`MIN_NEIGHBOURS` columns take part. ``(g_x, g_y)`` are clipped to
 :data:`MAX_SLOPE` (about 56 degrees). Columns without a slope (undetected, too few neighbours)
 get ``0``, a facet facing the wall. Every voxel of a column takes its column's slope, and ``P`` is
-rebuilt with facets (:func:`nlospipe.transport.facets.build_facet_sparse`). The same data term
-(with the same noise weights) is then solved again from zero with the same solver settings.
+rebuilt with facets (:func:`nlospipe.transport.facets.build_facet_sparse`) on the band around the
+first solve's surface only (:func:`surface_band`: the voxels within :data:`BAND_HALF_DEPTH_M` in
+depth of the peak of every column reaching :data:`BAND_FRACTION` of the detection threshold). The
+same data term (with the same noise weights) is then solved again from zero with the same solver
+settings, up to ``facet_max_iter`` NNLS iterations (200 against the first solve's 60).
 
 Why: with point voxels the 35-degree board of the validation set came out as two terraces facing
 the wall, 5.2 cm too near it, with its middle missing. The facet model knows that a tilted
@@ -24,7 +27,9 @@ error -5.2 to -3.0 cm. Boards and letters gained recall (0.87 to 0.93, 0.94 to 0
 positives (0.075 to 0.097, 0.118 to 0.138); sphere 0.78 / 0.017 became 0.80 / 0.019. A pass
 where no column has a slope is skipped (it would only add the facets' cosines and samples). The window, jump and clip were
 chosen on the same renders (a 5 x 5 window with a 15 cm jump left tilted unchanged), so those
-numbers are not an independent test of these constants.
+numbers are not an independent test of these constants. The band and the 200 iterations (session 7)
+took the sum of recall minus false positives over the four scenes from 3.14 to 3.32 (tilted
+0.94 / 0.046, boards 0.91 / 0.050; docs/reconstruct.md item 6), chosen on the same renders.
 """
 
 from __future__ import annotations
@@ -35,7 +40,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import SurfaceMaps
+from nlospipe.stages.surface import SurfaceMaps, surface_maps
 
 WINDOW = 3
 """Neighbourhood half-width, columns (a 7 x 7 window)."""
@@ -51,6 +56,14 @@ MAX_SLOPE = 1.5
 
 TILTED_SLOPE = 0.05
 """A column counts as tilted in the record above this |dz/dx| or |dz/dy| (about 3 degrees)."""
+
+BAND_FRACTION = 0.25
+"""A column of the first solve joins the band of the facet solve when its confidence reaches this
+fraction of the detection threshold (0.05 of the reference confidence under the default relative
+detection, 0.025 under the absolute one)."""
+
+BAND_HALF_DEPTH_M = 0.15
+"""Half-depth of the band around the first solve's peak in each band column (m; three 5 cm voxels)."""
 
 ORIENTATION_MODES = ("auto", "on", "off")
 
@@ -76,6 +89,19 @@ def surface_slopes(maps: SurfaceMaps, grid: VoxelGrid, window: int = WINDOW, max
             gx[iy, ix] = float(np.clip(sx, -max_slope, max_slope))
             gy[iy, ix] = float(np.clip(sy, -max_slope, max_slope))
     return gx, gy
+
+
+def surface_band(volume: np.ndarray, grid: VoxelGrid, threshold: float, fraction: float = BAND_FRACTION,
+                 half_depth_m: float = BAND_HALF_DEPTH_M) -> np.ndarray:
+    """Boolean mask (grid shape) of the voxels the facet solve models: in every column whose confidence
+    (its largest value, :mod:`nlospipe.stages.surface`) reaches ``fraction * threshold``, the voxels
+    whose centre depth lies within ``half_depth_m`` of the column's peak depth. ``threshold`` is the
+    absolute detection threshold the first solve's maps were read with."""
+    maps = surface_maps(volume, grid, fraction * threshold)
+    z = grid.axes[2]
+    depth = np.where(maps.detected, maps.peak_depth_m, np.nan)
+    with np.errstate(invalid="ignore"):  # the maps are float32: a micron of slack for the rounding
+        return np.abs(z[:, None, None] - depth[None].astype(np.float64)) <= half_depth_m + 1e-6
 
 
 def voxel_slopes(gx: np.ndarray, gy: np.ndarray, grid: VoxelGrid, active: np.ndarray) -> np.ndarray:
@@ -107,15 +133,18 @@ def resolve_orientation(mode: str, solver: str, plain_transport: bool, time_reso
 @dataclass(frozen=True)
 class OrientationRecord:
     """What the pass did, for the volume store: columns tilted by more than :data:`TILTED_SLOPE`, their
-    mean ``|g_x|`` and ``|g_y|``, the facet samples per axis, seconds (slopes and the facet P)."""
+    mean ``|g_x|`` and ``|g_y|``, the facet samples per axis, seconds (slopes and the facet P), and the
+    voxels of the first solve and of the band the facet solve models (:func:`surface_band`)."""
 
     sloped_columns: int
     mean_abs_slope_x: float
     mean_abs_slope_y: float
     facet_samples: int
     seconds: float
+    first_voxels: int = 0
+    band_voxels: int = 0
 
     def to_dict(self) -> dict:
         return {"sloped_columns": self.sloped_columns, "mean_abs_slope_x": self.mean_abs_slope_x,
                 "mean_abs_slope_y": self.mean_abs_slope_y, "facet_samples": self.facet_samples,
-                "seconds": self.seconds}
+                "seconds": self.seconds, "first_voxels": self.first_voxels, "band_voxels": self.band_voxels}

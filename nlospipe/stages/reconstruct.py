@@ -612,10 +612,12 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
         problem.info["orientation"] = {"skipped": "no tilted column", "first_solve": first}
         return problem, result, method
     problem, record = oriented
-    result = _solve(method, problem, solver, nnls, coarse, progress, " on facets")
+    result = _solve(method, problem, solver, replace(nnls, max_iter=nnls.facet_max_iter), coarse, progress,
+                    " on facets")
     problem.info["orientation"] = record.to_dict() | {"first_solve": first}
     progress.note(f"orientation pass: {record.sloped_columns} columns tilted (mean |dz/dx| "
-                  f"{record.mean_abs_slope_x:.2f}, |dz/dy| {record.mean_abs_slope_y:.2f}), solved again on facets")
+                  f"{record.mean_abs_slope_x:.2f}, |dz/dy| {record.mean_abs_slope_y:.2f}), solved again on facets "
+                  f"in the band around the first surface ({record.band_voxels} of {record.first_voxels} voxels)")
     return problem, result, method
 
 
@@ -624,8 +626,9 @@ def oriented_problem(problem: Problem, volume: np.ndarray,
     """``problem`` with ``P`` rebuilt as facets tilted like the surface in ``volume``
     (:mod:`nlospipe.stages.orientation`), read with the default detection of the input's units;
     None when no column is tilted by more than :data:`nlospipe.stages.orientation.TILTED_SLOPE`.
-    The data, the weights and the active voxels stay; the column norms are the new P's, weighted
-    like the first P's (by the noise weights, as :func:`load_problem` does)."""
+    The data and the weights stay; the active voxels are the first P's within the band around the
+    first solve's surface (:func:`nlospipe.stages.orientation.surface_band`); the column norms are
+    the new P's, weighted like the first P's (by the noise weights, as :func:`load_problem` does)."""
     from nlospipe.stages.surface import default_detection, surface_maps
     from nlospipe.transport.facets import FACET_SAMPLES, build_facet_sparse
     from nlospipe.transport.operator import SparseTransport
@@ -639,18 +642,21 @@ def oriented_problem(problem: Problem, volume: np.ndarray,
     sloped = np.maximum(np.abs(gx), np.abs(gy)) > orientation.TILTED_SLOPE
     if not sloped.any():
         return None
-    geom = problem.geometry
+    first = problem.geometry
+    band = orientation.surface_band(volume, problem.grid, maps.threshold)
+    geom = replace(first, active=first.active_mask() & band)
     slopes = orientation.voxel_slopes(gx, gy, problem.grid, geom.active_indices())
     with progress.task("building P of facets", total=1) as advance:
         p_op = SparseTransport(build_facet_sparse(geom, slopes, FACET_SAMPLES), oshape=geom.oshape, ishape=geom.ishape)
         advance(1)
     data_op = p_op if problem.data_weights is None else Compose([Multiply(p_op.oshape, problem.data_weights), p_op])
     record = orientation.OrientationRecord(int(sloped.sum()), float(np.abs(gx[sloped]).mean()),
-                                           float(np.abs(gy[sloped]).mean()), FACET_SAMPLES, time.perf_counter() - t0)
+                                           float(np.abs(gy[sloped]).mean()), FACET_SAMPLES, time.perf_counter() - t0,
+                                           int(first.active_mask().sum()), int(geom.active_mask().sum()))
     info = dict(problem.info)
     info["operator"] = {**info.get("operator", {}), "facet_nnz": int(p_op.matrix.nnz)}
     return replace(problem, data_op=data_op, column_norms=model.column_norms(p_op, row_weights=problem.row_weights),
-                   info=info), record
+                   info=info, geometry=geom), record
 
 
 def reconstruct(input_path: str | Path, output: str | Path, calibration_path: str | Path | None = None,

@@ -271,12 +271,20 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     folder, paths = stores
     volume = tmp_path / "v.zarr"
     code, out = run("reconstruct", paths["tilted"], "-o", volume, "--solver", "nnls", "--orientation", "on",
-                    "--noise-model", "poisson", "--max-iter", "10")
+                    "--noise-model", "poisson", "--max-iter", "10", "--facet-iter", "7")
     assert code == 0, out
-    assert "orientation pass:" in out
-    model_info = open_store(volume).metadata["model"]
+    assert "orientation pass:" in out and "voxels)" in out
+    metadata = open_store(volume).metadata
+    model_info = metadata["model"]
     assert model_info["noise_model"] == "poisson"
-    assert model_info["orientation"]["facet_samples"] == 2 and model_info["operator"]["facet_nnz"] > 0
+    record = model_info["orientation"]
+    assert record["facet_samples"] == 2 and model_info["operator"]["facet_nnz"] > 0
+    # the solve on facets models the band around the first surface only, with its own iteration limit
+    assert 0 < record["band_voxels"] < record["first_voxels"]
+    assert record["first_solve"]["iterations"] <= 10 and metadata["convergence"]["iterations"] <= 7
+    code, out = run("reconstruct", paths["tilted"], "-o", tmp_path / "f.zarr", "--facet-iter", "0")
+    assert code == 1 and "--facet-iter must be a positive integer" in out
+    assert not (tmp_path / "f.zarr").exists()
     code, out = run("info", volume, "--quick")
     assert code == 0 and "noise model: poisson" in out and "orientation pass:" in out
     code, out = run("reconstruct", paths["tilted"], "-o", tmp_path / "p.zarr", "--solver", "nnls", "--orientation",

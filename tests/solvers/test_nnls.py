@@ -70,7 +70,7 @@ def test_the_full_l1_weight_gives_an_empty_volume():
     assert not solve_nnls(op, data, norms, NNLSSettings(l1_weight=1.0, max_iter=50)).volume.any()
 
 
-@pytest.mark.parametrize("bad", [dict(max_iter=0), dict(tol=-1.0), dict(l1_weight=2.0)])
+@pytest.mark.parametrize("bad", [dict(max_iter=0), dict(facet_max_iter=0), dict(tol=-1.0), dict(l1_weight=2.0)])
 def test_settings_refuse_nonsense(bad):
     with pytest.raises(ValueError):
         NNLSSettings(**bad)

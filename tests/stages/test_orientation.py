@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.orientation import resolve_orientation, surface_slopes, voxel_slopes
+from nlospipe.stages.orientation import resolve_orientation, surface_band, surface_slopes, voxel_slopes
 from nlospipe.stages.surface import SurfaceMaps
 
 GRID = VoxelGrid((-0.5, -0.5, 1.5), (0.05, 0.05, 0.01), (200, 20, 20))
@@ -51,6 +51,21 @@ def test_every_voxel_takes_its_columns_slope():
     gy = np.zeros((20, 20)); gy[3, 4] = -0.2
     active = np.ravel_multi_index(([0, 7, 9], [3, 3, 0], [4, 4, 0]), GRID.shape)
     np.testing.assert_array_equal(voxel_slopes(gx, gy, GRID, active), [[0.5, -0.2], [0.5, -0.2], [0, 0]])
+
+
+def test_the_band_holds_the_voxels_near_each_strong_columns_peak():
+    """Columns reaching a quarter of the threshold keep the voxels within 15 cm of their peak depth;
+    weaker columns keep none."""
+    volume = np.zeros(GRID.shape, np.float32)
+    volume[50, 4, 4] = 1.0                      # peak at z = 2.00 m
+    volume[120, 6, 6] = 0.3                     # 0.3 of 1: reaches 0.25 x 1
+    volume[30, 8, 8] = 0.2                      # below a quarter of the threshold
+    band = surface_band(volume, GRID, threshold=1.0)
+    z = GRID.axes[2]
+    np.testing.assert_array_equal(np.flatnonzero(band[:, 4, 4]), np.flatnonzero(np.abs(z - z[50]) <= 0.15 + 1e-9))
+    assert band[:, 4, 4].sum() == 31             # 1 cm depth steps: the peak and 15 either side
+    assert band[105:136, 6, 6].all() and band[:, 6, 6].sum() == 31
+    assert not band[:, 8, 8].any() and band.sum() == 62
 
 
 @pytest.mark.parametrize(("mode", "solver", "plain", "resolved", "kernel", "operator", "coarse", "expected"), [
