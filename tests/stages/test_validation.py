@@ -10,20 +10,20 @@ set is benchmarked, not tested, to keep CI short.
 import numpy as np
 import pytest
 
-from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
+from nlospipe.solvers.nnls import solve_nnls
 from nlospipe.stages.bench import filtered_backprojection
 from nlospipe.stages.evaluate import compare, truth_for
 from nlospipe.stages.interchange import import_tal
 from nlospipe.stages.reconstruct import ReconstructSettings, load_problem, reconstruct
-from nlospipe.stages.surface import surface_maps
+from nlospipe.stages.surface import surface_maps, volume_detection
 from nlospipe.stages.validation import DEFAULT_DIR, VOLUME, VOXEL_M
 from nlospipe.stores.store import create_store, open_store
 
 pytestmark = pytest.mark.skipif(not (DEFAULT_DIR / "letters.hdf5").exists(),
                                 reason=f"validation set not found at {DEFAULT_DIR} (it lives in ../shared)")
 
-# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.96 / 0.138 and 0.93 / 0.097
-FLOORS = {"letters": (0.90, 0.15), "boards": (0.83, 0.13)}
+# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.94 / 0.092 and 0.91 / 0.050
+FLOORS = {"letters": (0.90, 0.11), "boards": (0.86, 0.07)}
 
 
 @pytest.fixture(scope="module")
@@ -80,17 +80,20 @@ def _scaled_copy(source, target, factor):
 
 
 def test_the_depth_map_does_not_depend_on_the_data_units(imported, tmp_path):
-    """The whole default pipeline (signal level, data support, NNLS, detection) on scaled data."""
-    settings = NNLSSettings(max_iter=40)
+    """The whole default pipeline (signal level, data support, noise weights, NNLS, the orientation
+    pass and its band, detection) on scaled data."""
 
-    def maps(path):
-        problem = load_problem(path, None, ReconstructSettings())
-        volume = solve_nnls(problem.data_op, problem.data, problem.column_norms, settings).volume
-        return surface_maps(volume, problem.grid), problem.info["data_support_voxels"]
+    def maps(path, name):
+        store = open_store(reconstruct(path, tmp_path / f"v-{name}.zarr"), "volume")
+        model = store.metadata["model"]
+        grid = load_problem(path, None, ReconstructSettings()).grid
+        threshold, relative = volume_detection(store)
+        return (surface_maps(store.array("volume"), grid, threshold, relative),
+                (model["data_support_voxels"], model["orientation"]["band_voxels"]))
 
-    base, base_voxels = maps(imported["letters"])
+    base, base_voxels = maps(imported["letters"], "base")
     for factor in (1e-3, 1e3):
-        scaled, voxels = maps(_scaled_copy(imported["letters"], tmp_path / f"x{factor:g}.zarr", factor))
+        scaled, voxels = maps(_scaled_copy(imported["letters"], tmp_path / f"x{factor:g}.zarr", factor), f"{factor:g}")
         assert voxels == base_voxels
         assert np.array_equal(scaled.detected, base.detected)
         same = scaled.detected
@@ -143,8 +146,8 @@ def test_noise_weights_hold_back_phantoms_on_the_tilted_board(tilted):
 
 def test_the_orientation_pass_finds_more_of_the_tilted_board(tilted, tmp_path):
     """The default reconstruction (with the orientation pass) against --orientation off on the tilted
-    board: measured 0.79 / 0.090 with a signed median depth error of -3.0 cm, against 0.65 / 0.135
-    and -5.2 cm (docs/reconstruct.md)."""
+    board: measured 0.94 / 0.046 with a signed median depth error of -3.6 cm, against 0.65 / 0.135
+    and -5.2 cm (docs/reconstruct.md items 5 and 6)."""
     from nlospipe.stages.evaluate import evaluate
 
     scores = {}
@@ -154,6 +157,6 @@ def test_the_orientation_pass_finds_more_of_the_tilted_board(tilted, tmp_path):
         record = open_store(volume, "volume").metadata["model"].get("orientation")
         assert (record is not None) == (mode == "auto")
     on, off = scores["auto"], scores["off"]
-    assert on["recall_10cm"] >= 0.75 and on["false_positive_rate"] <= 0.12
+    assert on["recall_10cm"] >= 0.88 and on["false_positive_rate"] <= 0.07
     assert (on["recall_10cm"] - on["false_positive_rate"]) > (off["recall_10cm"] - off["false_positive_rate"]) + 0.1
     assert abs(on["depth_signed_median_m"]) < abs(off["depth_signed_median_m"]) - 0.01
