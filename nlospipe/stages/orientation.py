@@ -29,7 +29,9 @@ where no column has a slope is skipped (it would only add the facets' cosines an
 chosen on the same renders (a 5 x 5 window with a 15 cm jump left tilted unchanged), so those
 numbers are not an independent test of these constants. The band and the 200 iterations (session 7)
 took the sum of recall minus false positives over the four scenes from 3.14 to 3.32 (tilted
-0.94 / 0.046, boards 0.91 / 0.050; docs/reconstruct.md item 6), chosen on the same renders.
+0.94 / 0.046, boards 0.91 / 0.050; docs/reconstruct.md item 6), chosen on the same renders. One
+sample per facet with its footprint in time (:mod:`nlospipe.transport.facets`, item 7) then gave
+3.33, with fewer false positives on every scene (boards 0.91 / 0.046, tilted 0.89 / 0.024).
 """
 
 from __future__ import annotations

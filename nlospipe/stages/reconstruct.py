@@ -576,9 +576,9 @@ def _solve(method: str, problem: Problem, solver: ADMMSettings, nnls: NNLSSettin
                           column_norm_max=None if coarse is None else coarse.column_norm_max)
 
 
-FACET_NNZ_BOUND = 2.5
-"""The facet P's non-zeros over the point P's, at most (measured 1.76-1.90 on the validation renders:
-a facet's samples reach a bin or two more than its centre). Sizes the memory check of the pass."""
+FACET_BYTES_PER_NNZ = 16
+"""Bytes per non-zero of the facet P held by the solve: 4 for the float32 value and 4 for the int32
+column of the matrix, the same again for its transpose. Sizes the memory check of the pass."""
 
 
 def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMSettings = ADMMSettings(),
@@ -599,14 +599,17 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
     if not orient:
         return problem, result, method
     first = {"iterations": len(result.history), "relative_residual": relative_residual(problem, result.volume)}
-    point_nnz = problem.info.get("operator", {}).get("nnz")
-    need_gb = 2 * FACET_NNZ_BOUND * 8 * point_nnz / 1e9 if point_nnz else 0.0
-    if need_gb > settings.max_memory_gb:
-        progress.note(f"orientation pass skipped: its P of facets would need about {need_gb:.1f} GB (with its "
-                      f"transpose), above --max-memory {settings.max_memory_gb:g} GB; the first solve's volume is kept")
-        problem.info["orientation"] = {"skipped": f"needs about {need_gb:.1f} GB", "first_solve": first}
+    from nlospipe.transport.facets import FacetBudgetError
+
+    try:
+        oriented = oriented_problem(problem, result.volume, progress,
+                                    max_nnz=int(settings.max_memory_gb * 1e9 // FACET_BYTES_PER_NNZ))
+    except FacetBudgetError as exc:
+        need_gb = exc.nnz * FACET_BYTES_PER_NNZ / 1e9
+        progress.note(f"orientation pass skipped: its P of facets would need {need_gb:.2f} GB (with its transpose), "
+                      f"above --max-memory {settings.max_memory_gb:g} GB; the first solve's volume is kept")
+        problem.info["orientation"] = {"skipped": f"needs {need_gb:.2f} GB", "first_solve": first}
         return problem, result, method
-    oriented = oriented_problem(problem, result.volume, progress)
     if oriented is None:
         progress.note("orientation pass: no column of the first solve is tilted; its volume is kept")
         problem.info["orientation"] = {"skipped": "no tilted column", "first_solve": first}
@@ -621,14 +624,16 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
     return problem, result, method
 
 
-def oriented_problem(problem: Problem, volume: np.ndarray,
-                     progress=QUIET) -> tuple[Problem, orientation.OrientationRecord] | None:
+def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET,
+                     max_nnz: int | None = None) -> tuple[Problem, orientation.OrientationRecord] | None:
     """``problem`` with ``P`` rebuilt as facets tilted like the surface in ``volume``
     (:mod:`nlospipe.stages.orientation`), read with the default detection of the input's units;
     None when no column is tilted by more than :data:`nlospipe.stages.orientation.TILTED_SLOPE`.
     The data and the weights stay; the active voxels are the first P's within the band around the
     first solve's surface (:func:`nlospipe.stages.orientation.surface_band`); the column norms are
-    the new P's, weighted like the first P's (by the noise weights, as :func:`load_problem` does)."""
+    the new P's, weighted like the first P's (by the noise weights, as :func:`load_problem` does).
+    Raises :class:`nlospipe.transport.facets.FacetBudgetError` when the facet P would hold more
+    than ``max_nnz`` non-zeros (counted exactly before it is allocated)."""
     from nlospipe.stages.surface import default_detection, surface_maps
     from nlospipe.transport.facets import FACET_SAMPLES, build_facet_sparse
     from nlospipe.transport.operator import SparseTransport
@@ -647,7 +652,8 @@ def oriented_problem(problem: Problem, volume: np.ndarray,
     geom = replace(first, active=first.active_mask() & band)
     slopes = orientation.voxel_slopes(gx, gy, problem.grid, geom.active_indices())
     with progress.task("building P of facets", total=1) as advance:
-        p_op = SparseTransport(build_facet_sparse(geom, slopes, FACET_SAMPLES), oshape=geom.oshape, ishape=geom.ishape)
+        p_op = SparseTransport(build_facet_sparse(geom, slopes, FACET_SAMPLES, max_nnz=max_nnz), oshape=geom.oshape,
+                               ishape=geom.ishape)
         advance(1)
     data_op = p_op if problem.data_weights is None else Compose([Multiply(p_op.oshape, problem.data_weights), p_op])
     record = orientation.OrientationRecord(int(sloped.sum()), float(np.abs(gx[sloped]).mean()),

@@ -15,18 +15,31 @@ through its centre ``c_j``
 
 sampled at ``S x S`` points, with the unit normal ``n = (g_x, g_y, -1) / |(g_x, g_y, -1)|``
 (facing the wall). Each sample carries the four-cosine weight of a Lambertian facet
-(``docs/simulator.md``, the simulator's own radiometry) and the linear time kernel of ``P``:
+(``docs/simulator.md``, the simulator's own radiometry) and the linear time kernel of ``P``,
+averaged over the paths its sub-square spans (its *footprint* in time):
 
 .. math::
 
     P_{(w, k), j} = \frac{K \Delta x \Delta y}{S^2 |n_z|} \sum_{a,b}
-        \frac{\cos_l \cos_{in} \cos_{out} \cos_w}{|p - l|^2 |p - w|^2} \, \Lambda_k(\tau(p, w)),
+        \frac{\cos_l \cos_{in} \cos_{out} \cos_w}{|p - l|^2 |p - w|^2} \,
+        \bar\Lambda_k(\tau(p, w), h), \qquad
+    \bar\Lambda_k(\tau, h) = \frac{1}{2h} \int_{\tau - h}^{\tau + h} \Lambda_k(t)\, dt,
 
 ``cos_in = n.(l - p)/|l - p|`` and ``cos_out = n.(w - p)/|w - p|`` (samples with either cosine
 <= 0 see or light nothing), ``1 / |n_z|`` the facet's area per unit of column footprint, ``K``
-the rig's signal constant and ``Lambda_k`` the linear kernel's two taps. A facing facet
-(``g = 0``) differs from the point voxel only by ``cos_in cos_out`` (close to 1 near the axis)
-and its ``S^2`` samples.
+the rig's signal constant, ``tau`` the path in bins and ``Lambda_k(t) = max(0, 1 - |t - k|)``
+the linear kernel's tent. Over the sub-square ``tau`` changes as
+``tau_u u + tau_v v`` with ``tau_u = (e_l + e_w).(1, 0, g_x) / (c dt)`` and
+``tau_v = (e_l + e_w).(0, 1, g_y) / (c dt)`` (``e`` the unit vectors from ``l`` and ``w`` to
+``p``), so the paths it spans are spread as the convolution of two boxes of widths
+``a = |tau_u| dx / S`` and ``b = |tau_v| dy / S``. ``h = sqrt(a^2 + b^2) / 2`` is the half-width of
+the box of the same variance (``h <= 10^-3`` bins: the two taps of ``Lambda`` at ``tau``).
+
+Why the footprint: a tilted facet spans several bins of path (3-4 at 5 cm and a slope of 0.7),
+so point samples make its response a comb in time where the render's is smooth. With the
+validation's tilted board at its true depth and slope, the truth's relative residual through P
+was 0.285 for 2 x 2 point samples, 0.205 for 3 x 3 and 0.114 for 5 x 5, and 0.090 with the
+footprint at S = 1, 2 or 3 (docs/reconstruct.md item 7).
 
 :func:`build_facet_sparse` writes the CSR matrix of :func:`nlospipe.transport.operator.build_sparse`'s
 layout (row ``p T + k``, column = voxel index, columns increasing within a row) in two compiled
@@ -42,14 +55,27 @@ from numba import njit, prange
 from nlospipe.transport.kernels import _INT32_MAX, _LAUNCH_LOCK
 from nlospipe.transport.operator import TransportGeometry
 
-FACET_SAMPLES = 2
-"""Samples per axis of a facet (``S``). On the validation renders S = 2 gave recall minus false
-positives 3.13 over the four scenes and S = 3 3.11 (one orientation pass each; docs/reconstruct.md)."""
+FACET_SAMPLES = 1
+"""Samples per axis of a facet (``S``). With the footprint in time (module docstring) the truth of
+the validation's tilted board leaves the same relative residual through P at S = 1, 2 and 3
+(0.090), against 0.285 for 2 x 2 point samples without it (docs/reconstruct.md item 7)."""
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _tent_integral(s):  # pragma: no cover - compiled
+    """``int_{-inf}^{s} max(0, 1 - |t|) dt``."""
+    if s <= -1.0:
+        return 0.0
+    if s <= 0.0:
+        return 0.5 * (s + 1.0) * (s + 1.0)
+    if s < 1.0:
+        return 1.0 - 0.5 * (1.0 - s) * (1.0 - s)
+    return 1.0
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _facet_into(buf, j, p, x, slopes, normals, inv_nz, w, nw, spot, spot_normal, path_const, inv_c, start_ns, step_ns,
-                n_bins, dx, dy, samples, scale):  # pragma: no cover - compiled
+                n_bins, dx, dy, samples, scale, footprint):  # pragma: no cover - compiled
     """Add facet ``j``'s taps for patch ``p`` into ``buf`` (n_bins + 1); return the range of bins touched."""
     k_lo, k_hi = n_bins + 1, -1
     for a in range(samples):
@@ -73,6 +99,24 @@ def _facet_into(buf, j, p, x, slopes, normals, inv_nz, w, nw, spot, spot_normal,
                 continue
             amp = scale * inv_nz[j] * cos_l * cos_w * cos_in * cos_out / (d1 * d1 * d2 * d2)
             f = ((d1 + d2 + path_const[p]) * inv_c - start_ns) / step_ns
+            if footprint:
+                # the path's range over this sample's sub-square, in bins: tau(u, v) ~ f + g_u u + g_v v
+                ez = lz / d1 + wz / d2
+                g_u = ((lx / d1 + wx / d2) + slopes[j, 0] * ez) * inv_c / step_ns
+                g_v = ((ly / d1 + wy / d2) + slopes[j, 1] * ez) * inv_c / step_ns
+                a = abs(g_u) * dx / samples
+                b = abs(g_v) * dy / samples
+                h = 0.5 * np.sqrt(a * a + b * b)  # half-width of the box with the trapezoid's variance
+                if h > 1e-3:
+                    k_first = int(np.floor(f - h - 1.0))
+                    k_last = int(np.ceil(f + h + 1.0))
+                    for k in range(max(k_first, 0), min(k_last, n_bins - 1) + 1):
+                        weight = (_tent_integral(f + h - k) - _tent_integral(f - h - k)) / (2.0 * h)
+                        if weight > 0.0:
+                            buf[k] += amp * weight
+                            k_lo = min(k_lo, k)
+                            k_hi = max(k_hi, k)
+                    continue
             k0 = np.floor(f)
             frac = f - k0
             k = int(k0)
@@ -89,13 +133,13 @@ def _facet_into(buf, j, p, x, slopes, normals, inv_nz, w, nw, spot, spot_normal,
 
 @njit(parallel=True, cache=True, nogil=True)
 def _facet_row_counts(x, slopes, normals, inv_nz, w, nw, spot, spot_normal, path_const, inv_c, start_ns, step_ns,
-                      n_bins, dx, dy, samples, scale, row_counts):  # pragma: no cover - compiled
+                      n_bins, dx, dy, samples, scale, footprint, row_counts):  # pragma: no cover - compiled
     n_pix, m = w.shape[0], x.shape[0]
     for p in prange(n_pix):
         buf = np.zeros(n_bins + 1)
         for j in range(m):
             k_lo, k_hi = _facet_into(buf, j, p, x, slopes, normals, inv_nz, w, nw, spot, spot_normal, path_const,
-                                     inv_c, start_ns, step_ns, n_bins, dx, dy, samples, scale)
+                                     inv_c, start_ns, step_ns, n_bins, dx, dy, samples, scale, footprint)
             for k in range(k_lo, k_hi + 1):
                 if np.float32(buf[k]) != 0:
                     row_counts[p * n_bins + k] += 1
@@ -104,14 +148,14 @@ def _facet_row_counts(x, slopes, normals, inv_nz, w, nw, spot, spot_normal, path
 
 @njit(parallel=True, cache=True, nogil=True)
 def _facet_fill(x, slopes, normals, inv_nz, w, nw, spot, spot_normal, path_const, inv_c, start_ns, step_ns, n_bins,
-                dx, dy, samples, scale, cols, indptr, indices, data):  # pragma: no cover - compiled
+                dx, dy, samples, scale, footprint, cols, indptr, indices, data):  # pragma: no cover - compiled
     n_pix, m = w.shape[0], x.shape[0]
     for p in prange(n_pix):
         buf = np.zeros(n_bins + 1)
         cursor = indptr[p * n_bins:(p + 1) * n_bins].copy()
         for j in range(m):
             k_lo, k_hi = _facet_into(buf, j, p, x, slopes, normals, inv_nz, w, nw, spot, spot_normal, path_const,
-                                     inv_c, start_ns, step_ns, n_bins, dx, dy, samples, scale)
+                                     inv_c, start_ns, step_ns, n_bins, dx, dy, samples, scale, footprint)
             for k in range(k_lo, k_hi + 1):
                 value = np.float32(buf[k])
                 if value != 0:
@@ -129,11 +173,23 @@ def facet_normals(slopes: np.ndarray) -> np.ndarray:
     return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
-def build_facet_sparse(geom: TransportGeometry, slopes: np.ndarray, samples: int = FACET_SAMPLES) -> sp.csr_matrix:
+class FacetBudgetError(ValueError):
+    """The facet P would hold more non-zeros than the caller's budget (raised before it is allocated)."""
+
+    def __init__(self, nnz: int, max_nnz: int):
+        super().__init__(f"the facet P would hold {nnz} non-zeros, above the budget of {max_nnz}")
+        self.nnz, self.max_nnz = nnz, max_nnz
+
+
+def build_facet_sparse(geom: TransportGeometry, slopes: np.ndarray, samples: int = FACET_SAMPLES,
+                       footprint: bool = True, max_nnz: int | None = None) -> sp.csr_matrix:
     """The module's ``P`` as CSR (float32, int32 indices), shape ``(N T, nz ny nx)``.
 
     ``slopes`` (M, 2): ``(dz/dx, dz/dy)`` of every active voxel of ``geom`` (in the order of
-    ``geom.active_indices()``). Linear kernel only."""
+    ``geom.active_indices()``). ``footprint``: each sample spreads over the path range of its
+    sub-square (the model); False gives the plain sum over the ``S x S`` point samples. Raises
+    :class:`FacetBudgetError` when the exact count of non-zeros (the first pass) exceeds
+    ``max_nnz``, before the matrix is allocated. Linear kernel only."""
     if geom.kernel != "linear":
         raise ValueError(f"build_facet_sparse: facets use the linear kernel, not {geom.kernel!r}")
     if not (isinstance(samples, int) and samples >= 1):
@@ -156,12 +212,14 @@ def build_facet_sparse(geom: TransportGeometry, slopes: np.ndarray, samples: int
     scale = float(geom.scale) * dx * dy / samples**2
     args = (x, slopes, normals, inv_nz, w, nw, spot, np.asarray(geom.laser_normal, np.float64), path_const,
             1.0 / geom.c_light, float(geom.bins.start_ns), float(geom.bins.step_ns), int(geom.n_bins), float(dx),
-            float(dy), int(samples), scale)
+            float(dy), int(samples), scale, bool(footprint))
     row_counts = np.zeros(n_rows, np.int64)
     with _LAUNCH_LOCK:
         _facet_row_counts(*args, row_counts)
     indptr = np.concatenate([[0], np.cumsum(row_counts)]).astype(np.int64)
     nnz = int(indptr[-1])
+    if max_nnz is not None and nnz > max_nnz:
+        raise FacetBudgetError(nnz, int(max_nnz))
     if nnz > _INT32_MAX:
         raise ValueError(f"the facet P has {nnz} non-zeros (int32 overflow); use fewer voxels or patches")
     indices = np.empty(nnz, np.int32)

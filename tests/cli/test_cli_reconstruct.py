@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from nlospipe.cli import app
 from nlospipe.stores.store import open_store
+from nlospipe.transport.facets import FACET_SAMPLES
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = str(ROOT / "calib" / "rigs" / "small.toml")
@@ -278,7 +279,7 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     model_info = metadata["model"]
     assert model_info["noise_model"] == "poisson"
     record = model_info["orientation"]
-    assert record["facet_samples"] == 2 and model_info["operator"]["facet_nnz"] > 0
+    assert record["facet_samples"] == FACET_SAMPLES and model_info["operator"]["facet_nnz"] > 0
     # the solve on facets models the band around the first surface only, with its own iteration limit
     assert 0 < record["band_voxels"] < record["first_voxels"]
     assert record["first_solve"]["iterations"] <= 10 and metadata["convergence"]["iterations"] <= 7
@@ -293,12 +294,29 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     assert not (tmp_path / "p.zarr").exists()
     code, out = run("reconstruct", paths["tilted"], "-o", tmp_path / "q.zarr", "--orientation", "sometimes")
     assert code == 1 and "orientation must be one of auto, on, off" in out
-    # a P of facets above --max-memory is not built: the first solve is kept, and the store says why.
-    # The limit lies between what the point P needs (2 x 8 bytes per non-zero, with its transpose)
-    # and the facet P's bound (2.5 times that)
-    point_nnz = model_info["operator"]["nnz"]
-    small = tmp_path / "m.zarr"
-    code, out = run("reconstruct", paths["tilted"], "-o", small, "--solver", "nnls", "--orientation", "on",
-                    "--max-iter", "5", "--max-memory", f"{30 * point_nnz / 1e9:.9f}")
-    assert code == 0 and "orientation pass skipped" in out
-    assert "GB" in open_store(small).metadata["model"]["orientation"]["skipped"]
+    # a P of facets above --max-memory is not built (its non-zeros are counted first): the first
+    # solve is kept, and the record says why. The same first solve as above gives the same band,
+    # so the facet P of that run needs exactly facet_nnz x 16 bytes with its transpose
+    from dataclasses import replace
+
+    from nlospipe.progress import QuietProgress
+    from nlospipe.solvers.nnls import NNLSSettings
+    from nlospipe.stages.reconstruct import FACET_BYTES_PER_NNZ, ReconstructSettings, load_problem, solve_problem
+
+    class NoteCollector(QuietProgress):
+        def __init__(self, notes):
+            self.notes = notes
+
+        def note(self, message):
+            self.notes.append(message)
+
+    settings = ReconstructSettings(solver="nnls", orientation="on", noise_model="poisson")
+    nnls = NNLSSettings(max_iter=10, facet_max_iter=2)
+    need_gb = model_info["operator"]["facet_nnz"] * FACET_BYTES_PER_NNZ / 1e9
+    for limit_gb, skipped in ((need_gb, False), (need_gb * (1 - 1e-6), True)):
+        problem = load_problem(paths["tilted"], None, settings)
+        notes = []
+        problem, _, _ = solve_problem(problem, replace(settings, max_memory_gb=limit_gb), nnls=nnls,
+                                      progress=NoteCollector(notes))
+        assert ("skipped" in problem.info["orientation"]) is skipped
+        assert any("orientation pass skipped" in note and "--max-memory" in note for note in notes) is skipped

@@ -1,4 +1,5 @@
-"""P of oriented facets (transport/facets.py) against a plain numpy sum over the facet samples."""
+"""P of oriented facets (transport/facets.py) against plain numpy sums over the facet samples, with
+and without the footprint in time, and against a fine point sampling of the facet."""
 
 import math
 
@@ -6,7 +7,7 @@ import numpy as np
 import pytest
 
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.transport.facets import build_facet_sparse, facet_normals
+from nlospipe.transport.facets import FacetBudgetError, build_facet_sparse, facet_normals
 from nlospipe.transport.operator import TimeBins, TransportGeometry
 
 
@@ -20,8 +21,15 @@ def _geometry(kernel="linear"):
         bins=TimeBins(15.5, 0.05, 160), kernel=kernel, scale=2.0)
 
 
-def _brute_force(geom, slopes, samples):
-    """Dense (N T, voxels) facet P by explicit loops over patches, voxels and samples."""
+def _tent_average(f, h, k, points=4001):
+    """Mean of max(0, 1 - |t - k|) over t in [f - h, f + h], by the midpoint rule."""
+    t = f - h + (np.arange(points) + 0.5) * (2 * h / points)
+    return float(np.maximum(0.0, 1.0 - np.abs(t - k)).mean())
+
+
+def _brute_force(geom, slopes, samples, footprint=False):
+    """Dense (N T, voxels) facet P by explicit loops over patches, voxels and samples; with
+    ``footprint``, each sample's tent averaged over the path range of its sub-square."""
     n, t = geom.n_pixels, geom.n_bins
     out = np.zeros((n * t, geom.grid.size))
     centres = geom.grid.centres().reshape(-1, 3)
@@ -44,6 +52,15 @@ def _brute_force(geom, slopes, samples):
                         continue
                     amp = geom.scale * dx * dy / samples**2 / abs(normal[2]) * math.prod(cosines) / (d1**2 * d2**2)
                     f = ((d1 + d2 + fixed) / C_LIGHT_M_PER_NS - geom.bins.start_ns) / geom.bins.step_ns
+                    if footprint:
+                        e = (x - spot) / d1 + (x - w) / d2
+                        per_m = 1.0 / (C_LIGHT_M_PER_NS * geom.bins.step_ns)
+                        width_u = abs(e @ [1.0, 0.0, gx]) * per_m * dx / samples
+                        width_v = abs(e @ [0.0, 1.0, gy]) * per_m * dy / samples
+                        h = 0.5 * math.hypot(width_u, width_v)
+                        for kk in range(max(0, math.floor(f - h - 1)), min(t, math.ceil(f + h + 1) + 1)):
+                            out[p * t + kk, col] += amp * _tent_average(f, h, kk)
+                        continue
                     k = math.floor(f)
                     for kk, share in ((k, 1 - (f - k)), (k + 1, f - k)):
                         if 0 <= kk < t:
@@ -55,11 +72,66 @@ def _brute_force(geom, slopes, samples):
 def test_facets_match_the_sum_over_their_samples(samples):
     geom = _geometry()
     slopes = np.random.default_rng(samples).uniform(-0.8, 0.8, (geom.active_indices().size, 2))
-    got = build_facet_sparse(geom, slopes, samples)
+    got = build_facet_sparse(geom, slopes, samples, footprint=False)
     assert got.has_sorted_indices
     want = _brute_force(geom, slopes, samples)
     np.testing.assert_allclose(got.toarray(), want, rtol=2e-5, atol=1e-6 * want.max())
     assert got.nnz == np.count_nonzero(want.astype(np.float32))
+
+
+@pytest.mark.parametrize("samples", [1, 2])
+def test_the_footprint_matches_a_numerical_average_of_the_tent(samples):
+    """The closed-form average of the linear kernel over each sample's path range against the
+    midpoint rule, every entry."""
+    geom = _geometry()
+    slopes = np.random.default_rng(10 + samples).uniform(-0.8, 0.8, (geom.active_indices().size, 2))
+    got = build_facet_sparse(geom, slopes, samples).toarray()
+    want = _brute_force(geom, slopes, samples, footprint=True)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * want.max())
+
+
+def _moments(matrix, geom):
+    """Per (patch, voxel): total over time, mean bin and variance in bins^2."""
+    dense = matrix.toarray().reshape(geom.n_pixels, geom.n_bins, -1)
+    k = np.arange(geom.n_bins)[None, :, None]
+    total = dense.sum(axis=1)
+    mean = (dense * k).sum(axis=1) / total
+    return total, mean, (dense * (k - mean[:, None]) ** 2).sum(axis=1) / total
+
+
+def test_one_sample_with_its_footprint_spreads_in_time_like_a_fine_sampling_of_the_facet():
+    """A facet of slope 0.7 (paths over several bins of 0.05 ns), against 16 x 16 point samples: at
+    S = 1 the footprint gives the fine sampling's total, mean time and time spread per (patch,
+    voxel) to a few per cent (measured 1-2 %, 0.1-0.3 standard deviations and 3-5 %), S = 2 closer
+    still; one point sample has 2 % of the spread (the comb)."""
+    geom = _geometry()
+    m = geom.active_indices().size
+    slopes = np.tile([0.7, 0.0], (m, 1))
+    cols = geom.active_indices()
+    fine = _moments(build_facet_sparse(geom, slopes, 16, footprint=False)[:, cols], geom)
+    lit = fine[0] > 1e-3 * fine[0].max()
+    sd = np.sqrt(fine[2][lit])
+    assert np.median(sd) > 2.0                           # the facet spans several bins
+
+    def errors(samples, footprint=True):
+        total, mean, var = _moments(build_facet_sparse(geom, slopes, samples, footprint=footprint)[:, cols], geom)
+        return (np.abs(total[lit] / fine[0][lit] - 1).max(), np.percentile(np.abs(mean[lit] - fine[1][lit]) / sd, 95),
+                np.median(var[lit] / fine[2][lit]))
+
+    one, two, point = errors(1), errors(2), errors(1, footprint=False)
+    assert one[0] < 0.04 and one[1] < 0.4 and abs(one[2] - 1) < 0.08
+    assert two[1] < one[1] and abs(two[2] - 1) < 0.04
+    assert point[2] < 0.1
+
+
+def test_a_facet_p_above_the_budget_is_refused_before_it_is_built():
+    geom = _geometry()
+    slopes = np.zeros((geom.active_indices().size, 2))
+    nnz = build_facet_sparse(geom, slopes).nnz
+    assert build_facet_sparse(geom, slopes, max_nnz=nnz).nnz == nnz
+    with pytest.raises(FacetBudgetError, match="budget") as refused:
+        build_facet_sparse(geom, slopes, max_nnz=nnz - 1)
+    assert refused.value.nnz == nnz
 
 
 def test_a_tilted_facet_spreads_its_light_over_more_bins_than_a_facing_one():
