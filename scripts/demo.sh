@@ -2,7 +2,7 @@
 # The whole pipeline on the simulated paper rig:
 #   simulate capture + calibration sweep -> calibrate -> prefactor -> reconstruct -> render -> evaluate
 # Usage: scripts/demo.sh NLOSPIPE RUN_DIR   (make demo passes .venv/bin/nlospipe and run/)
-# Measured: 91 s on a 2-core Xeon once .venv exists (2026-12-16, session 6; the README says more; the
+# Measured: 94 s on a 2-core Xeon once .venv exists (2026-12-16, session 7; the README says more; the
 # independent render at the end adds a few seconds).
 set -euo pipefail
 NLOSPIPE=${1:-nlospipe}
