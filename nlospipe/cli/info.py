@@ -60,11 +60,16 @@ def info(
     if isinstance(model_info, dict) and model_info.get("noise_model"):
         console.print(f"  noise model: {model_info['noise_model']}")
     orientation = model_info.get("orientation") if isinstance(model_info, dict) else None
-    if isinstance(orientation, dict):
+    if isinstance(orientation, dict) and "skipped" in orientation:
+        console.print(f"  orientation pass skipped ({orientation['skipped']}); the convergence above is the first "
+                      f"solve's")
+    elif isinstance(orientation, dict):
+        band = (f", on {orientation['band_voxels']} of {orientation['first_voxels']} voxels (the band around the first "
+                f"surface)" if "band_voxels" in orientation else "")
         console.print(f"  orientation pass: {orientation.get('sloped_columns')} columns tilted (mean |dz/dx| "
                       f"{orientation.get('mean_abs_slope_x', float('nan')):.2f}, |dz/dy| "
                       f"{orientation.get('mean_abs_slope_y', float('nan')):.2f}), facets of "
-                      f"{orientation.get('facet_samples')} x {orientation.get('facet_samples')} samples; the "
+                      f"{orientation.get('facet_samples')} x {orientation.get('facet_samples')} samples{band}; the "
                       f"convergence above is the solve on facets")
     for key, value in (record.get("metadata") or {}).items():
         if key == "convergence":

@@ -288,6 +288,7 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     assert not (tmp_path / "f.zarr").exists()
     code, out = run("info", volume, "--quick")
     assert code == 0 and "noise model: poisson" in out and "orientation pass:" in out
+    assert f"of {record['first_voxels']} voxels (the band" in " ".join(out.split())
     code, out = run("reconstruct", paths["tilted"], "-o", tmp_path / "p.zarr", "--solver", "nnls", "--orientation",
                     "on", "--operator", "procedural")
     assert code == 1 and "--orientation on" in out and "sparse operator" in out
@@ -320,3 +321,22 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
                                       progress=NoteCollector(notes))
         assert ("skipped" in problem.info["orientation"]) is skipped
         assert any("orientation pass skipped" in note and "--max-memory" in note for note in notes) is skipped
+
+
+def test_info_says_when_the_orientation_pass_was_skipped(stores, tmp_path):
+    """A volume whose pass was skipped (its record holds the reason only) is shown as skipped, not as
+    a pass of unknown columns."""
+    from nlospipe.stores.store import create_store
+
+    _, paths = stores
+    source = open_store(paths["tilted"])
+    volume = tmp_path / "skipped.zarr"
+    metadata = {"model": {"noise_model": "poisson",
+                          "orientation": {"skipped": "needs 3.20 GB", "first_solve": {"iterations": 60}}}}
+    with create_store(volume, "volume", rig=source.rig, settings={}, inputs=[source], metadata=metadata) as out:
+        out.put("volume", np.zeros((2, 2, 2), np.float32))
+        for name in ("objective", "primal_residual", "dual_residual", "seconds"):
+            out.put(name, np.zeros(1))
+    code, out = run("info", volume, "--quick")
+    assert code == 0, out
+    assert "orientation pass skipped (needs 3.20 GB)" in " ".join(out.split()) and "None columns" not in out
