@@ -81,7 +81,8 @@ def reconstruct(
                                     "operator). The second solve models only the voxels within 15 cm in depth of "
                                     "the first surface (docs/reconstruct.md)"),
     facet_iter: int = typer.Option(None, "--facet-iter", help="NNLS iterations at most in the orientation pass's "
-                                   "solve on facets (default 200; --max-iter sets the first solve's)"),
+                                   "solve on facets (default 200; --max-iter sets the first solve's; ADMM uses "
+                                   "--max-iter in both)"),
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):

@@ -8,6 +8,7 @@ Layers: :func:`load_problem` turns stores into arrays and a forward model,
 
 from __future__ import annotations
 
+import math
 import resource
 import time
 from dataclasses import asdict, dataclass, replace
@@ -601,13 +602,16 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
     first = {"iterations": len(result.history), "relative_residual": relative_residual(problem, result.volume)}
     from nlospipe.transport.facets import FacetBudgetError
 
+    budget = settings.max_memory_gb * 1e9 / FACET_BYTES_PER_NNZ
     try:
         oriented = oriented_problem(problem, result.volume, progress,
-                                    max_nnz=int(settings.max_memory_gb * 1e9 // FACET_BYTES_PER_NNZ))
+                                    max_nnz=int(budget) if math.isfinite(budget) else None)
     except FacetBudgetError as exc:
         need_gb = exc.nnz * FACET_BYTES_PER_NNZ / 1e9
-        progress.note(f"orientation pass skipped: its P of facets would need {need_gb:.2f} GB (with its transpose), "
-                      f"above --max-memory {settings.max_memory_gb:g} GB; the first solve's volume is kept")
+        why = (f"its P of facets would have {exc.nnz} non-zeros, more than int32 indices hold" if exc.int32 else
+               f"its P of facets would need {need_gb:.2f} GB (with its transpose), above --max-memory "
+               f"{settings.max_memory_gb:g} GB")
+        progress.note(f"orientation pass skipped: {why}; the first solve's volume is kept")
         problem.info["orientation"] = {"skipped": f"needs {need_gb:.2f} GB", "first_solve": first}
         return problem, result, method
     if oriented is None:

@@ -104,9 +104,10 @@ def _facet_into(buf, j, p, x, slopes, normals, inv_nz, w, nw, spot, spot_normal,
                 ez = lz / d1 + wz / d2
                 g_u = ((lx / d1 + wx / d2) + slopes[j, 0] * ez) * inv_c / step_ns
                 g_v = ((ly / d1 + wy / d2) + slopes[j, 1] * ez) * inv_c / step_ns
-                a = abs(g_u) * dx / samples
-                b = abs(g_v) * dy / samples
-                h = 0.5 * np.sqrt(a * a + b * b)  # half-width of the box with the trapezoid's variance
+                width_u = abs(g_u) * dx / samples
+                width_v = abs(g_v) * dy / samples
+                # half-width of the box with the trapezoid's variance
+                h = 0.5 * np.sqrt(width_u * width_u + width_v * width_v)
                 if h > 1e-3:
                     k_first = int(np.floor(f - h - 1.0))
                     k_last = int(np.ceil(f + h + 1.0))
@@ -174,11 +175,13 @@ def facet_normals(slopes: np.ndarray) -> np.ndarray:
 
 
 class FacetBudgetError(ValueError):
-    """The facet P would hold more non-zeros than the caller's budget (raised before it is allocated)."""
+    """The facet P would hold more non-zeros than the caller's budget, or than int32 indices hold
+    (``int32``); raised after the counting pass, before anything is allocated."""
 
-    def __init__(self, nnz: int, max_nnz: int):
-        super().__init__(f"the facet P would hold {nnz} non-zeros, above the budget of {max_nnz}")
-        self.nnz, self.max_nnz = nnz, max_nnz
+    def __init__(self, nnz: int, max_nnz: int, int32: bool = False):
+        limit = "int32 indices hold" if int32 else f"the budget of {max_nnz}"
+        super().__init__(f"the facet P would hold {nnz} non-zeros, more than {limit}")
+        self.nnz, self.max_nnz, self.int32 = nnz, max_nnz, int32
 
 
 def build_facet_sparse(geom: TransportGeometry, slopes: np.ndarray, samples: int = FACET_SAMPLES,
@@ -221,7 +224,7 @@ def build_facet_sparse(geom: TransportGeometry, slopes: np.ndarray, samples: int
     if max_nnz is not None and nnz > max_nnz:
         raise FacetBudgetError(nnz, int(max_nnz))
     if nnz > _INT32_MAX:
-        raise ValueError(f"the facet P has {nnz} non-zeros (int32 overflow); use fewer voxels or patches")
+        raise FacetBudgetError(nnz, _INT32_MAX, int32=True)
     indices = np.empty(nnz, np.int32)
     data = np.empty(nnz, np.float32)
     with _LAUNCH_LOCK:

@@ -314,7 +314,7 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     settings = ReconstructSettings(solver="nnls", orientation="on", noise_model="poisson")
     nnls = NNLSSettings(max_iter=10, facet_max_iter=2)
     need_gb = model_info["operator"]["facet_nnz"] * FACET_BYTES_PER_NNZ / 1e9
-    for limit_gb, skipped in ((need_gb, False), (need_gb * (1 - 1e-6), True)):
+    for limit_gb, skipped in ((need_gb * (1 + 1e-6), False), (need_gb * (1 - 1e-6), True)):
         problem = load_problem(paths["tilted"], None, settings)
         notes = []
         problem, _, _ = solve_problem(problem, replace(settings, max_memory_gb=limit_gb), nnls=nnls,

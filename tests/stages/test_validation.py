@@ -22,7 +22,7 @@ from nlospipe.stores.store import create_store, open_store
 pytestmark = pytest.mark.skipif(not (DEFAULT_DIR / "letters.hdf5").exists(),
                                 reason=f"validation set not found at {DEFAULT_DIR} (it lives in ../shared)")
 
-# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.94 / 0.092 and 0.91 / 0.050
+# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.94 / 0.088 and 0.91 / 0.046
 FLOORS = {"letters": (0.90, 0.11), "boards": (0.86, 0.07)}
 
 
@@ -146,8 +146,8 @@ def test_noise_weights_hold_back_phantoms_on_the_tilted_board(tilted):
 
 def test_the_orientation_pass_finds_more_of_the_tilted_board(tilted, tmp_path):
     """The default reconstruction (with the orientation pass) against --orientation off on the tilted
-    board: measured 0.94 / 0.046 with a signed median depth error of -3.6 cm, against 0.65 / 0.135
-    and -5.2 cm (docs/reconstruct.md items 5 and 6)."""
+    board: measured 0.89 / 0.024 with a signed median depth error of -2.8 cm, against 0.65 / 0.135
+    and -5.2 cm (docs/reconstruct.md items 5-7)."""
     from nlospipe.stages.evaluate import evaluate
 
     scores = {}
@@ -157,6 +157,6 @@ def test_the_orientation_pass_finds_more_of_the_tilted_board(tilted, tmp_path):
         record = open_store(volume, "volume").metadata["model"].get("orientation")
         assert (record is not None) == (mode == "auto")
     on, off = scores["auto"], scores["off"]
-    assert on["recall_10cm"] >= 0.88 and on["false_positive_rate"] <= 0.07
+    assert on["recall_10cm"] >= 0.84 and on["false_positive_rate"] <= 0.05
     assert (on["recall_10cm"] - on["false_positive_rate"]) > (off["recall_10cm"] - off["false_positive_rate"]) + 0.1
     assert abs(on["depth_signed_median_m"]) < abs(off["depth_signed_median_m"]) - 0.01

@@ -99,14 +99,15 @@ def _moments(matrix, geom):
     return total, mean, (dense * (k - mean[:, None]) ** 2).sum(axis=1) / total
 
 
-def test_one_sample_with_its_footprint_spreads_in_time_like_a_fine_sampling_of_the_facet():
-    """A facet of slope 0.7 (paths over several bins of 0.05 ns), against 16 x 16 point samples: at
-    S = 1 the footprint gives the fine sampling's total, mean time and time spread per (patch,
-    voxel) to a few per cent (measured 1-2 %, 0.1-0.3 standard deviations and 3-5 %), S = 2 closer
-    still; one point sample has 2 % of the spread (the comb)."""
+@pytest.mark.parametrize("slope", [(0.7, 0.0), (0.0, 0.7), (0.5, -0.5), (-0.7, 0.3)])
+def test_one_sample_with_its_footprint_spreads_in_time_like_a_fine_sampling_of_the_facet(slope):
+    """Facets of slope about 0.7 (paths over several bins of 0.05 ns), against 16 x 16 point samples: at
+    S = 1 the footprint gives the fine sampling's mean time and time spread per (patch, voxel)
+    (measured within 0.15-0.34 standard deviations and 2-5 %), S = 2 closer still; one point sample
+    has 1-2 % of the spread (the comb)."""
     geom = _geometry()
     m = geom.active_indices().size
-    slopes = np.tile([0.7, 0.0], (m, 1))
+    slopes = np.tile(slope, (m, 1))
     cols = geom.active_indices()
     fine = _moments(build_facet_sparse(geom, slopes, 16, footprint=False)[:, cols], geom)
     lit = fine[0] > 1e-3 * fine[0].max()
@@ -119,7 +120,11 @@ def test_one_sample_with_its_footprint_spreads_in_time_like_a_fine_sampling_of_t
                 np.median(var[lit] / fine[2][lit]))
 
     one, two, point = errors(1), errors(2), errors(1, footprint=False)
-    assert one[0] < 0.04 and one[1] < 0.4 and abs(one[2] - 1) < 0.08
+    # the footprint only moves a sample's light in time: its totals are the point sample's (which
+    # differ from the fine sampling's by the amplitude's change across the facet, 2-8 % here)
+    np.testing.assert_allclose(one[0], point[0], rtol=1e-5, atol=1e-7)
+    assert two[0] < one[0]
+    assert one[1] < 0.4 and abs(one[2] - 1) < 0.08
     assert two[1] < one[1] and abs(two[2] - 1) < 0.04
     assert point[2] < 0.1
 
