@@ -154,14 +154,15 @@ NUMBER = st.one_of(st.integers(-3, 10**6), st.floats(-1e6, 1e6), SPECIAL,
 
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(flag=st.sampled_from(["--voxel-size", "--pixel-bin", "--max-memory", "--prune", "--tv", "--l1", "--max-iter",
-                             "--irl1-rounds", "--whiten", "--time-blur", "--depth-substeps", "--coarse-to-fine"]),
+                             "--irl1-rounds", "--whiten", "--time-blur", "--depth-substeps", "--coarse-to-fine",
+                             "--facet-iter"]),
        value=NUMBER)
 def test_reconstruct_arguments_are_accepted_or_refused_cleanly(base, flag, value):
     folder, stores = base
     out = folder / "fuzz-volume.zarr"
     shutil.rmtree(out, ignore_errors=True)
     args = ["reconstruct", stores["transient"], "-o", out, "--max-iter", "1", "--irl1-rounds", "1", flag, str(value)]
-    if flag in ("--max-iter", "--irl1-rounds") and isinstance(value, int) and value > 3:
+    if flag in ("--max-iter", "--irl1-rounds", "--facet-iter") and isinstance(value, int) and value > 3:
         return   # valid, and as slow as asked
     if flag == "--voxel-size" and isinstance(value, (int, float)) and 0 < value < 0.02:
         return   # valid but tens of millions of voxels: refused by memory, covered by test_cli_messages
