@@ -42,7 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import SurfaceMaps, surface_maps
+from nlospipe.stages.surface import SurfaceMaps
 
 WINDOW = 3
 """Neighbourhood half-width, columns (a 7 x 7 window)."""
@@ -93,15 +93,14 @@ def surface_slopes(maps: SurfaceMaps, grid: VoxelGrid, window: int = WINDOW, max
     return gx, gy
 
 
-def surface_band(volume: np.ndarray, grid: VoxelGrid, threshold: float, fraction: float = BAND_FRACTION,
+def surface_band(maps: SurfaceMaps, grid: VoxelGrid, fraction: float = BAND_FRACTION,
                  half_depth_m: float = BAND_HALF_DEPTH_M) -> np.ndarray:
     """Boolean mask (grid shape) of the voxels the facet solve models: in every column whose confidence
-    (its largest value, :mod:`nlospipe.stages.surface`) reaches ``fraction * threshold``, the voxels
-    whose centre depth lies within ``half_depth_m`` of the column's peak depth. ``threshold`` is the
-    absolute detection threshold the first solve's maps were read with."""
-    maps = surface_maps(volume, grid, fraction * threshold)
+    (its largest value, :mod:`nlospipe.stages.surface`) reaches ``fraction`` times the threshold the
+    first solve's ``maps`` were read with, the voxels whose centre depth lies within
+    ``half_depth_m`` of the column's peak depth."""
     z = grid.axes[2]
-    depth = np.where(maps.detected, maps.peak_depth_m, np.nan)
+    depth = np.where(maps.confidence >= fraction * maps.threshold, maps.peak_depth_m, np.nan)
     with np.errstate(invalid="ignore"):  # the maps are float32: a micron of slack for the rounding
         return np.abs(z[:, None, None] - depth[None].astype(np.float64)) <= half_depth_m + 1e-6
 

@@ -652,7 +652,7 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET,
     if not sloped.any():
         return None
     first = problem.geometry
-    band = orientation.surface_band(volume, problem.grid, maps.threshold)
+    band = orientation.surface_band(maps, problem.grid)
     geom = replace(first, active=first.active_mask() & band)
     slopes = orientation.voxel_slopes(gx, gy, problem.grid, geom.active_indices())
     with progress.task("building P of facets", total=1) as advance:

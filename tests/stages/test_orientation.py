@@ -5,7 +5,7 @@ import pytest
 
 from nlospipe.grid import VoxelGrid
 from nlospipe.stages.orientation import resolve_orientation, surface_band, surface_slopes, voxel_slopes
-from nlospipe.stages.surface import SurfaceMaps
+from nlospipe.stages.surface import SurfaceMaps, surface_maps
 
 GRID = VoxelGrid((-0.5, -0.5, 1.5), (0.05, 0.05, 0.01), (200, 20, 20))
 
@@ -60,7 +60,7 @@ def test_the_band_holds_the_voxels_near_each_strong_columns_peak():
     volume[50, 4, 4] = 1.0                      # peak at z = 2.00 m
     volume[120, 6, 6] = 0.3                     # 0.3 of 1: reaches 0.25 x 1
     volume[30, 8, 8] = 0.2                      # below a quarter of the threshold
-    band = surface_band(volume, GRID, threshold=1.0)
+    band = surface_band(surface_maps(volume, GRID, 1.0), GRID)
     z = GRID.axes[2]
     np.testing.assert_array_equal(np.flatnonzero(band[:, 4, 4]), np.flatnonzero(np.abs(z - z[50]) <= 0.15 + 1e-9))
     assert band[:, 4, 4].sum() == 31             # 1 cm depth steps: the peak and 15 either side
