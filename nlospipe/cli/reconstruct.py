@@ -78,8 +78,8 @@ def reconstruct(
     orientation: str = typer.Option("auto", "--orientation", help="solve once more with every voxel a facet tilted "
                                     "like the surface the first solve found (slopes from its depth map): on, off, or "
                                     "auto (on where NNLS fits a time-resolved transient with the sparse linear "
-                                    "operator). The second solve models only the voxels within 15 cm in depth of "
-                                    "the first surface (docs/reconstruct.md)"),
+                                    "operator). The second solve models only the voxels from 8 cm in front of the "
+                                    "first surface to 25 cm behind it (docs/reconstruct.md)"),
     facet_iter: int = typer.Option(None, "--facet-iter", help="NNLS iterations at most in the orientation pass's "
                                    "solve on facets (default 200; --max-iter sets the first solve's; ADMM uses "
                                    "--max-iter in both)"),

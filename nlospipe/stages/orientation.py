@@ -13,8 +13,10 @@ fitted where at least :data:`MIN_NEIGHBOURS` columns take part. ``(g_x, g_y)`` a
 :data:`MAX_SLOPE` (about 56 degrees). Columns without a slope (undetected, too few neighbours)
 get ``0``, a facet facing the wall. Every voxel of a column takes its column's slope, and ``P`` is
 rebuilt with facets (:func:`nlospipe.transport.facets.build_facet_sparse`) on the band around the
-first solve's surface only (:func:`surface_band`: the voxels within :data:`BAND_HALF_DEPTH_M` in
-depth of the peak of every column reaching :data:`BAND_FRACTION` of the detection threshold). The
+first solve's surface only (:func:`surface_band`: the voxels from :data:`BAND_NEAR_M` in front of
+to :data:`BAND_FAR_M` behind the peak of every column reaching :data:`BAND_FRACTION` of the
+detection threshold; behind reaches further because the point-voxel solve places surfaces too
+near the wall). The
 same data term (with the same noise weights) is then solved again from zero with the same solver
 settings, up to ``facet_max_iter`` NNLS iterations (200 against the first solve's 60).
 
@@ -64,8 +66,14 @@ BAND_FRACTION = 0.25
 fraction of the detection threshold (0.05 of the reference confidence under the default relative
 detection, 0.025 under the absolute one)."""
 
-BAND_HALF_DEPTH_M = 0.15
-"""Half-depth of the band around the first solve's peak in each band column (m; three 5 cm voxels)."""
+BAND_NEAR_M = 0.08
+"""How far in front of (nearer the wall than) the first solve's peak the band reaches in each band column (m)."""
+
+BAND_FAR_M = 0.25
+"""How far behind (further from the wall than) the first solve's peak the band reaches (m). Larger than
+:data:`BAND_NEAR_M` because the point-voxel first solve puts surfaces too near the wall (signed median
+depth error of ``--orientation off`` on the validation renders: -0.2, -5.2, -3.8 and +0.1 cm on
+boards, tilted, sphere, letters; docs/reconstruct.md item 8)."""
 
 ORIENTATION_MODES = ("auto", "on", "off")
 
@@ -93,16 +101,17 @@ def surface_slopes(maps: SurfaceMaps, grid: VoxelGrid, window: int = WINDOW, max
     return gx, gy
 
 
-def surface_band(maps: SurfaceMaps, grid: VoxelGrid, fraction: float = BAND_FRACTION,
-                 half_depth_m: float = BAND_HALF_DEPTH_M) -> np.ndarray:
+def surface_band(maps: SurfaceMaps, grid: VoxelGrid, fraction: float = BAND_FRACTION, near_m: float = BAND_NEAR_M,
+                 far_m: float = BAND_FAR_M) -> np.ndarray:
     """Boolean mask (grid shape) of the voxels the facet solve models: in every column whose confidence
     (its largest value, :mod:`nlospipe.stages.surface`) reaches ``fraction`` times the threshold the
-    first solve's ``maps`` were read with, the voxels whose centre depth lies within
-    ``half_depth_m`` of the column's peak depth."""
+    first solve's ``maps`` were read with, the voxels whose centre depth ``z`` satisfies
+    ``d - near_m <= z <= d + far_m`` for the column's peak depth ``d`` (metres from the wall)."""
     z = grid.axes[2]
     depth = np.where(maps.confidence >= fraction * maps.threshold, maps.peak_depth_m, np.nan)
+    offset = z[:, None, None] - depth[None].astype(np.float64)
     with np.errstate(invalid="ignore"):  # the maps are float32: a micron of slack for the rounding
-        return np.abs(z[:, None, None] - depth[None].astype(np.float64)) <= half_depth_m + 1e-6
+        return (offset >= -near_m - 1e-6) & (offset <= far_m + 1e-6)
 
 
 def voxel_slopes(gx: np.ndarray, gy: np.ndarray, grid: VoxelGrid, active: np.ndarray) -> np.ndarray:

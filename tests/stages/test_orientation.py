@@ -54,18 +54,29 @@ def test_every_voxel_takes_its_columns_slope():
 
 
 def test_the_band_holds_the_voxels_near_each_strong_columns_peak():
-    """Columns reaching a quarter of the threshold keep the voxels within 15 cm of their peak depth;
-    weaker columns keep none."""
+    """Columns reaching a quarter of the threshold keep the voxels from 8 cm in front of their peak
+    depth to 25 cm behind it; weaker columns keep none."""
     volume = np.zeros(GRID.shape, np.float32)
     volume[50, 4, 4] = 1.0                      # peak at z = 2.00 m
     volume[120, 6, 6] = 0.3                     # 0.3 of 1: reaches 0.25 x 1
     volume[30, 8, 8] = 0.2                      # below a quarter of the threshold
+    volume[195, 2, 2] = 0.5                     # near the back of the box: the band is cut there
     band = surface_band(surface_maps(volume, GRID, 1.0), GRID)
     z = GRID.axes[2]
-    np.testing.assert_array_equal(np.flatnonzero(band[:, 4, 4]), np.flatnonzero(np.abs(z - z[50]) <= 0.15 + 1e-9))
-    assert band[:, 4, 4].sum() == 31             # 1 cm depth steps: the peak and 15 either side
-    assert band[105:136, 6, 6].all() and band[:, 6, 6].sum() == 31
-    assert not band[:, 8, 8].any() and band.sum() == 62
+    np.testing.assert_array_equal(np.flatnonzero(band[:, 4, 4]), np.arange(42, 76))
+    np.testing.assert_array_equal(np.flatnonzero(band[:, 4, 4]),
+                                  np.flatnonzero((z >= z[50] - 0.08 - 1e-9) & (z <= z[50] + 0.25 + 1e-9)))
+    assert band[112:146, 6, 6].all() and band[:, 6, 6].sum() == 34   # 1 cm steps: 8 in front, 25 behind
+    np.testing.assert_array_equal(np.flatnonzero(band[:, 2, 2]), np.arange(187, 200))
+    assert not band[:, 8, 8].any() and band.sum() == 34 + 34 + 13
+
+
+def test_the_band_reaches_as_asked():
+    """A symmetric band of 15 cm either side, asked for explicitly, holds the peak and 15 voxels each way."""
+    volume = np.zeros(GRID.shape, np.float32)
+    volume[50, 4, 4] = 1.0
+    band = surface_band(surface_maps(volume, GRID, 1.0), GRID, near_m=0.15, far_m=0.15)
+    np.testing.assert_array_equal(np.flatnonzero(band[:, 4, 4]), np.arange(35, 66))
 
 
 @pytest.mark.parametrize(("mode", "solver", "plain", "resolved", "kernel", "operator", "coarse", "expected"), [

@@ -146,8 +146,8 @@ def test_noise_weights_hold_back_phantoms_on_the_tilted_board(tilted):
 
 def test_the_orientation_pass_finds_more_of_the_tilted_board(tilted, tmp_path):
     """The default reconstruction (with the orientation pass) against --orientation off on the tilted
-    board: measured 0.89 / 0.024 with a signed median depth error of -2.8 cm, against 0.65 / 0.135
-    and -5.2 cm (docs/reconstruct.md items 5-7)."""
+    board: measured 0.92 / 0.024 with a signed median depth error of -2.3 cm (the issue's targets:
+    0.90, 0.05, 2.5 cm), against 0.65 / 0.135 and -5.2 cm (docs/reconstruct.md items 5-8)."""
     from nlospipe.stages.evaluate import evaluate
 
     scores = {}
@@ -157,6 +157,7 @@ def test_the_orientation_pass_finds_more_of_the_tilted_board(tilted, tmp_path):
         record = open_store(volume, "volume").metadata["model"].get("orientation")
         assert (record is not None) == (mode == "auto")
     on, off = scores["auto"], scores["off"]
-    assert on["recall_10cm"] >= 0.84 and on["false_positive_rate"] <= 0.05
+    assert on["recall_10cm"] >= 0.90 and on["false_positive_rate"] <= 0.05
+    assert abs(on["depth_signed_median_m"]) <= 0.025
     assert (on["recall_10cm"] - on["false_positive_rate"]) > (off["recall_10cm"] - off["false_positive_rate"]) + 0.1
     assert abs(on["depth_signed_median_m"]) < abs(off["depth_signed_median_m"]) - 0.01
