@@ -33,7 +33,9 @@ numbers are not an independent test of these constants. The band and the 200 ite
 took the sum of recall minus false positives over the four scenes from 3.14 to 3.32 (tilted
 0.94 / 0.046, boards 0.91 / 0.050; docs/reconstruct.md item 6), chosen on the same renders. One
 sample per facet with its footprint in time (:mod:`nlospipe.transport.facets`, item 7) then gave
-3.33, with fewer false positives on every scene (boards 0.91 / 0.046, tilted 0.89 / 0.024).
+3.33, with fewer false positives on every scene (boards 0.91 / 0.046, tilted 0.89 / 0.024). The
+asymmetric band (session 8, item 8) then took tilted to 0.92 / 0.024 with a signed median of
+-2.3 cm (from -2.8 cm), the other scenes unchanged.
 """
 
 from __future__ import annotations
