@@ -16,9 +16,9 @@ rebuilt with facets (:func:`nlospipe.transport.facets.build_facet_sparse`) on th
 first solve's surface only (:func:`surface_band`: the voxels from :data:`BAND_NEAR_M` in front of
 to :data:`BAND_FAR_M` behind the peak of every column reaching :data:`BAND_FRACTION` of the
 detection threshold; behind reaches further because the point-voxel solve places surfaces too
-near the wall). The
-same data term (with the same noise weights) is then solved again from zero with the same solver
-settings, up to ``facet_max_iter`` NNLS iterations (200 against the first solve's 60).
+near the wall). The same data term (with the same noise weights) is then solved again from zero
+with the same solver settings, up to ``facet_max_iter`` NNLS iterations (200 against the first
+solve's 60).
 
 Why: with point voxels the 35-degree board of the validation set came out as two terraces facing
 the wall, 5.2 cm too near it, with its middle missing. The facet model knows that a tilted
