@@ -100,7 +100,9 @@ def test_flags_show_no_type_placeholder(command):
     assert result.exit_code == 0 and not lines, lines
 
 
-def test_short_version_flag_and_shell_completion():
+def test_short_version_flag_and_shell_completion(monkeypatch):
+    import typer.completion
+
     from nlospipe import __version__
     from nlospipe.cli import app
 
@@ -108,5 +110,8 @@ def test_short_version_flag_and_shell_completion():
     for flag in ("-V", "--version"):
         result = runner.invoke(app, [flag])
         assert result.exit_code == 0 and result.output.strip() == f"nlospipe {__version__}"
-    result = runner.invoke(app, ["--show-completion", "bash"], prog_name="nlospipe")
+    # --show-completion takes no value: typer detects the parent shell, which fails in a process
+    # started without one (a detached job), so the test names bash itself
+    monkeypatch.setattr(typer.completion, "_get_shell_name", lambda: "bash")
+    result = runner.invoke(app, ["--show-completion"], prog_name="nlospipe")
     assert result.exit_code == 0 and "_nlospipe_completion" in result.output and "complete" in result.output
