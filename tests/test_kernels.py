@@ -227,7 +227,7 @@ def test_sparse_transport_keeps_p_transpose_in_bin_major_order():
     m = random_csr(rng, n * t, 12, 0.3)
     op = SparseTransport(m, oshape=(n, t), ishape=(12,))
     dense = m.toarray()
-    stored = op._matrix_t.toarray()
+    stored = op.matrix_t.toarray()
     for pixel in range(n):
         for k in range(t):
             np.testing.assert_array_equal(stored[:, k * n + pixel], dense[pixel * t + k])

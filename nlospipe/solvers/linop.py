@@ -73,6 +73,15 @@ class Linop:
 
     __call__ = forward
 
+    def residual_gradient(self, x: np.ndarray, b: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """``(A^H (A x - b), ||A x - b||^2)``: the gradient of ``1/2 ||A x - b||^2`` and twice its
+        value (``b`` None: 0, so the first is ``A^H A x``). One forward and one adjoint here;
+        operators that can do both in one pass (the stored transport) override it."""
+        residual = self.forward(x)
+        if b is not None:
+            residual = residual - b
+        return self.adjoint(residual), float(np.linalg.norm(np.asarray(residual, np.float64))) ** 2
+
     @property
     def H(self) -> "Linop":
         """The adjoint operator ``A^H``."""
@@ -169,6 +178,20 @@ class Compose(Linop):
         for op in self.ops:
             y = op.adjoint(y)
         return y
+
+    def residual_gradient(self, x, b=None):
+        """As :meth:`Linop.residual_gradient`, passed down to an operator that does it in one pass:
+        a :class:`Multiply` applied first (``A D``) is folded into the input and the gradient, and
+        a :class:`Multiply` applied last (``W A``) goes to the operator's
+        ``weighted_residual_gradient`` when it has one."""
+        if len(self.ops) > 1 and isinstance(self.ops[-1], Multiply):
+            scale = self.ops[-1].weights
+            inner = self.ops[0] if len(self.ops) == 2 else Compose(self.ops[:-1])
+            gradient, misfit = inner.residual_gradient(np.asarray(x) * scale, b)
+            return (gradient * scale).astype(self.dtype, copy=False), misfit
+        if len(self.ops) == 2 and isinstance(self.ops[0], Multiply) and hasattr(self.ops[1], "weighted_residual_gradient"):
+            return self.ops[1].weighted_residual_gradient(x, b, self.ops[0].weights)
+        return super().residual_gradient(x, b)
 
 
 class Sum(Linop):

@@ -92,7 +92,6 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
     b_norm = float(np.linalg.norm(b))
 
     normalised = Compose([data_op, Multiply(shape, to_v)])  # w -> A (to_v * w)
-    forward, adjoint = normalised.forward, normalised.adjoint
 
     # for A >= 0 (P with row weights and column scales: transient input) a start on the support is
     # near the Perron vector; for other A (C P) it is still a valid start, only not a privileged one
@@ -100,15 +99,18 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
     result.operator_norm = float(np.sqrt(lipschitz))
     result.data_scale = scale
     step = np.float32(1.0 / lipschitz)
-    threshold = np.float32(settings.l1_weight * max(float(adjoint(b).max()), 0.0) / lipschitz)
+    threshold = np.float32(0.0)
+    if settings.l1_weight > 0:  # A^T b is minus the gradient at w = 0
+        threshold = np.float32(settings.l1_weight * max(float((-normalised.residual_gradient(np.zeros(shape, np.float32),
+                                                                                             b)[0]).max()), 0.0)
+                               / lipschitz)
     w = np.zeros(shape, np.float32)
     y = w.copy()
     momentum = 1.0
     converged = False
     for iteration in range(1, settings.max_iter + 1):
         start = time.perf_counter()
-        residual = forward(y) - b
-        gradient = adjoint(residual)
+        gradient, misfit_sq = normalised.residual_gradient(y, b)  # one pass over P where it is stored
         w_new = np.maximum(y - step * gradient - threshold, 0.0).astype(np.float32)
         change = w_new - w
         if np.vdot(y - w_new, change) > 0:  # adaptive restart: the step went uphill
@@ -119,7 +121,7 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
         w_norm = float(np.linalg.norm(w_new))
         relative_change = float(np.linalg.norm(change)) / w_norm if w_norm > 0 else 0.0
         w = w_new
-        misfit = float(np.linalg.norm(residual))
+        misfit = float(np.sqrt(misfit_sq))
         result.history.append(IterationRecord(0, iteration, 0.5 * misfit**2, misfit / b_norm, relative_change, 0,
                                               time.perf_counter() - start, 0.0))
         if callback is not None:

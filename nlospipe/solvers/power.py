@@ -61,9 +61,7 @@ def operator_norm_squared(
     x /= np.linalg.norm(x)
     estimate = 0.0
     for k in range(iterations):
-        ax = op.forward(x)
-        new = float(np.linalg.norm(ax.astype(np.float64, copy=False))) ** 2
-        y = op.adjoint(ax)
+        y, new = op.residual_gradient(x)  # A^H A x and ||A x||^2
         y_norm = float(np.linalg.norm(y.astype(np.float64, copy=False)))
         if y_norm == 0.0 or not np.isfinite(y_norm):
             return new if np.isfinite(new) else estimate

@@ -198,7 +198,7 @@ def spmv_bandwidth(op, repeats: int = 5, baseline: bool = True) -> dict:
     """
     import numba
 
-    m, m_t = op.matrix, op._matrix_t  # the CSR of P^T that SparseTransport keeps for the adjoint
+    m, m_t = op.matrix, op.matrix_t  # the CSR of P^T that SparseTransport forms for the adjoint
     x = np.ones(op.isize, np.float32)
     y = np.ones(op.osize, np.float32)
     needed = m.data.nbytes + m.indices.nbytes + m.indptr.nbytes + x.nbytes + y.nbytes

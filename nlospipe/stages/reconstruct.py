@@ -577,9 +577,11 @@ def _solve(method: str, problem: Problem, solver: ADMMSettings, nnls: NNLSSettin
                           column_norm_max=None if coarse is None else coarse.column_norm_max)
 
 
-FACET_BYTES_PER_NNZ = 16
+FACET_BYTES_PER_NNZ = 12
 """Bytes per non-zero of the facet P held by the solve: 4 for the float32 value and 4 for the int32
-column of the matrix, the same again for its transpose. Sizes the memory check of the pass."""
+column of the matrix, and up to 4 for the column renumbered over the active voxels that the one-pass
+gradient reads (2 up to 65 536 active voxels; :mod:`nlospipe.transport.gradient_kernel`). NNLS
+never forms the transpose. Sizes the memory check of the pass."""
 
 
 def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMSettings = ADMMSettings(),
@@ -609,7 +611,7 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
     except FacetBudgetError as exc:
         need_gb = exc.nnz * FACET_BYTES_PER_NNZ / 1e9
         why = (f"its P of facets would have {exc.nnz} non-zeros, more than int32 indices hold" if exc.int32 else
-               f"its P of facets would need {need_gb:.2f} GB (with its transpose), above --max-memory "
+               f"its P of facets would need {need_gb:.2f} GB, above --max-memory "
                f"{settings.max_memory_gb:g} GB")
         progress.note(f"orientation pass skipped: {why}; the first solve's volume is kept")
         problem.info["orientation"] = {"skipped": f"needs {need_gb:.2f} GB", "first_solve": first}

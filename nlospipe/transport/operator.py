@@ -562,7 +562,10 @@ class SparseTransport(MatrixLinop):
 
     Forward and adjoint run :class:`~nlospipe.transport.kernels.CsrKernel` (numba, all
     threads, float32 accumulation) on ``matrix`` and on the CSR matrix of its transpose, the
-    latter with its columns in bin-major order (:func:`bin_major_transpose`).
+    latter with its columns in bin-major order (:func:`bin_major_transpose`). The transpose is
+    formed on the first adjoint (or read of :attr:`matrix_t`), not before: a gradient solver
+    calls :meth:`residual_gradient` instead, one pass over ``matrix`` alone
+    (:mod:`nlospipe.transport.gradient_kernel`), and never needs it.
     """
 
     def __init__(self, geom_or_matrix, oshape=None, ishape=None, chunk_pixels: int | None = None,
@@ -582,16 +585,53 @@ class SparseTransport(MatrixLinop):
                          dtype=np.float32, transpose=False)
         if matrix_t is not None and matrix_t.shape != (self.matrix.shape[1], self.matrix.shape[0]):
             raise ValueError(f"SparseTransport: matrix_t of shape {matrix_t.shape} is not the transpose's shape")
-        self._matrix_t = bin_major_transpose(self.matrix, *self.oshape) if matrix_t is None else matrix_t
+        self._matrix_t = matrix_t
         self._kernel = CsrKernel(self.matrix)
-        self._kernel_t = CsrKernel(self._matrix_t)
+        self._kernel_t = None
+        self._gradient = None
+        self._weights = (None, None)
+
+    @property
+    def matrix_t(self) -> sp.csr_matrix:
+        """``P^T`` in bin-major column order (:func:`bin_major_transpose`), formed on first use."""
+        if self._matrix_t is None:
+            self._matrix_t = bin_major_transpose(self.matrix, *self.oshape)
+        return self._matrix_t
 
     def _forward(self, x):
         return self._kernel.matvec(x)
 
     def _adjoint(self, y):
+        if self._kernel_t is None:
+            self._kernel_t = CsrKernel(self.matrix_t)
         n, t = self.oshape
         return self._kernel_t.matvec(np.ascontiguousarray(y.reshape(n, t).T, dtype=np.float32))
+
+    def residual_gradient(self, x, b=None):
+        """``(P^T (P x - b), ||P x - b||^2)`` in one pass over ``P`` (``b`` None: 0)."""
+        return self.weighted_residual_gradient(x, b, None)
+
+    def weighted_residual_gradient(self, x, b, weights):
+        """``(P^T W (W P x - b), ||W P x - b||^2)`` with ``W = diag(weights)`` (``weights``
+        broadcast to ``oshape``; None: the identity), one pass over ``P``
+        (:class:`~nlospipe.transport.gradient_kernel.ResidualGradientKernel`)."""
+        from nlospipe.transport.gradient_kernel import ResidualGradientKernel
+
+        if self._gradient is None:
+            self._gradient = ResidualGradientKernel(self.matrix)
+        flat = None
+        if weights is not None:
+            if self._weights[0] is not weights:  # the same weights every iteration: flatten once
+                self._weights = (weights, np.ascontiguousarray(np.broadcast_to(weights, self.oshape),
+                                                               np.float32).ravel())
+            flat = self._weights[1]
+        x = np.asarray(x)
+        if x.shape != self.ishape:
+            raise ValueError(f"SparseTransport: input shape {x.shape} != ishape {self.ishape}")
+        if b is not None and np.shape(b) != self.oshape:
+            raise ValueError(f"SparseTransport: data shape {np.shape(b)} != oshape {self.oshape}")
+        gradient, misfit = self._gradient(x, b, flat)
+        return gradient.reshape(self.ishape), misfit
 
 
 def bin_major_transpose(matrix: sp.csr_matrix, n_pixels: int, n_bins: int) -> sp.csr_matrix:

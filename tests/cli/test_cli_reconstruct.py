@@ -297,7 +297,7 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     assert code == 1 and "orientation must be one of auto, on, off" in out
     # a P of facets above --max-memory is not built (its non-zeros are counted first): the first
     # solve is kept, and the record says why. The same first solve as above gives the same band,
-    # so the facet P of that run needs exactly facet_nnz x 16 bytes with its transpose
+    # so the facet P of that run needs exactly facet_nnz x FACET_BYTES_PER_NNZ bytes
     from dataclasses import replace
 
     from nlospipe.progress import QuietProgress
