@@ -102,11 +102,6 @@ class ResidualGradientKernel:
         self._starts = None
         self._unit_weights = None
 
-    @property
-    def nbytes(self) -> int:
-        """Bytes of the arrays this kernel adds to the matrix's (the renumbered indices)."""
-        return int(self.cols.nbytes + self.active.nbytes)
-
     def __call__(self, x: np.ndarray, b: np.ndarray | None = None, weights=None) -> tuple[np.ndarray, float]:
         """The gradient (float32, ``C`` entries) and ``||W A x - b||^2`` (float); ``b`` None is 0,
         ``weights`` None is ``W = I``, else ``R`` row weights (float32, C-contiguous)."""
