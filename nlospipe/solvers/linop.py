@@ -82,6 +82,14 @@ class Linop:
             residual = residual - b
         return self.adjoint(residual), float(np.linalg.norm(np.asarray(residual, np.float64))) ** 2
 
+    def on_active(self) -> "tuple[Linop, np.ndarray] | None":
+        """``(A_S, S)``: the operator on its active input entries ``S`` (flat indices of ``ishape``,
+        the entries whose column of ``A`` is not zero), ``A_S x_S = A x`` for any ``x`` that is
+        ``x_S`` on ``S`` and 0 elsewhere, with input shape ``(|S|,)``. A solver whose iterate stays
+        0 off ``S`` can then iterate on ``|S|`` entries instead of the whole volume. None (the
+        default) when the operator has no such form."""
+        return None
+
     @property
     def H(self) -> "Linop":
         """The adjoint operator ``A^H``."""
@@ -192,6 +200,26 @@ class Compose(Linop):
         if len(self.ops) == 2 and isinstance(self.ops[0], Multiply) and hasattr(self.ops[1], "weighted_residual_gradient"):
             return self.ops[1].weighted_residual_gradient(x, b, self.ops[0].weights)
         return super().residual_gradient(x, b)
+
+    def on_active(self):
+        """As :meth:`Linop.on_active`, for the two forms :meth:`residual_gradient` folds: ``A D``
+        (the column scales ``D`` taken on the active entries) and ``W A``, with ``A`` an operator
+        that has the form itself."""
+        if len(self.ops) > 1 and isinstance(self.ops[-1], Multiply):
+            inner = self.ops[0] if len(self.ops) == 2 else Compose(self.ops[:-1])
+            restricted = inner.on_active()
+            if restricted is None:
+                return None
+            op, active = restricted
+            scale = np.broadcast_to(self.ops[-1].weights, self.ishape).reshape(-1)[active]
+            return Compose([op, Multiply(op.ishape, scale, self.dtype)]), active
+        if len(self.ops) == 2 and isinstance(self.ops[0], Multiply):
+            restricted = self.ops[1].on_active()
+            if restricted is None:
+                return None
+            op, active = restricted
+            return Compose([self.ops[0], op]), active
+        return None
 
 
 class Sum(Linop):

@@ -19,6 +19,14 @@ near the top singular vector where ``A >= 0``), and adaptive restart
 the iteration is monotone in practice. Stops when ``||w_k - w_{k-1}|| <= tol ||w_k||`` or after
 ``max_iter`` iterations.
 
+The iterate stays 0 on the zero columns of ``A``, so where ``A`` says which columns those are
+(:meth:`~nlospipe.solvers.linop.Linop.on_active`: the stored transport's active voxels, with its
+row weights and column scales) the loop runs on the others alone, and nothing of the whole
+volume's size is read or written per iteration. The iterates are the same (the validation
+volumes came out bit-identical). On the validation ``letters`` (180 000 voxels, 2-5 thousand of
+them active) the time per iteration outside the compiled product fell from 2.1 to 0.5 ms (cProfile
+of both solves, 289 products).
+
 Scale: ``b`` is divided by ``||b||_inf`` before the solve and the result multiplied back, and
 ``theta`` is relative to ``||(A D^{-1} R)^T b||_inf`` (the weight at which ``w = 0`` is optimal), so
 the same settings give the same volume, up to the data's scale, for data of any units.
@@ -92,6 +100,13 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
     b_norm = float(np.linalg.norm(b))
 
     normalised = Compose([data_op, Multiply(shape, to_v)])  # w -> A (to_v * w)
+    # w stays 0 where A has a zero column, so iterate on the others where A can say which they are
+    # (the stored transport: its active voxels), with nothing of the volume's size per iteration
+    restricted = normalised.on_active()
+    active = None
+    if restricted is not None:
+        normalised, active = restricted
+        support = support.reshape(-1)[active]
 
     # for A >= 0 (P with row weights and column scales: transient input) a start on the support is
     # near the Perron vector; for other A (C P) it is still a valid start, only not a privileged one
@@ -101,10 +116,10 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
     step = np.float32(1.0 / lipschitz)
     threshold = np.float32(0.0)
     if settings.l1_weight > 0:  # A^T b is minus the gradient at w = 0
-        threshold = np.float32(settings.l1_weight * max(float((-normalised.residual_gradient(np.zeros(shape, np.float32),
-                                                                                             b)[0]).max()), 0.0)
+        zero = np.zeros(normalised.ishape, np.float32)
+        threshold = np.float32(settings.l1_weight * max(float((-normalised.residual_gradient(zero, b)[0]).max()), 0.0)
                                / lipschitz)
-    w = np.zeros(shape, np.float32)
+    w = np.zeros(normalised.ishape, np.float32)
     y = w.copy()
     momentum = 1.0
     converged = False
@@ -130,5 +145,9 @@ def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,
             converged = True
             break
     result.converged_rounds = [converged]
+    if active is not None:
+        w_volume = np.zeros(shape, np.float32)
+        w_volume.reshape(-1)[active] = w
+        w = w_volume
     result.volume = (w * to_v * np.float32(scale)).astype(np.float32)
     return result

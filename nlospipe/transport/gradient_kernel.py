@@ -77,7 +77,8 @@ class ResidualGradientKernel:
         Row blocks (default: the numba threads at the first call).
 
     ``x`` and the gradient have ``C`` entries (the full volume); only the active columns (those
-    with a non-zero) are read and written, the others of the gradient are 0.
+    with a non-zero, :attr:`active`) are read and written, the others of the gradient are 0.
+    :meth:`on_active` takes and returns the active entries alone.
     """
 
     def __init__(self, matrix, n_blocks: int | None = None):
@@ -108,6 +109,20 @@ class ResidualGradientKernel:
         x = np.asarray(x, np.float32).ravel()
         if x.size != self.shape[1]:
             raise ValueError(f"ResidualGradientKernel: x has {x.size} entries, matrix has {self.shape[1]} columns")
+        active_gradient, misfit = self.on_active(x[self.active], b, weights)
+        gradient = np.zeros(self.shape[1], np.float32)
+        gradient[self.active] = active_gradient
+        return gradient, misfit
+
+    def on_active(self, x_active: np.ndarray, b: np.ndarray | None = None,
+                  weights=None) -> tuple[np.ndarray, float]:
+        """As the call, with ``x`` and the gradient given on the active columns only
+        (:attr:`active`, ``n`` entries): what a solver that iterates on those columns calls, so
+        that nothing of the size of the whole volume is read or written per product."""
+        x_active = np.ascontiguousarray(x_active, np.float32).ravel()
+        if x_active.size != self.active.size:
+            raise ValueError(f"ResidualGradientKernel: x has {x_active.size} entries, the matrix has "
+                             f"{self.active.size} active columns")
         b = np.zeros(self.shape[0], np.float32) if b is None else np.ascontiguousarray(np.asarray(b, np.float32).ravel())
         if b.size != self.shape[0]:
             raise ValueError(f"ResidualGradientKernel: b has {b.size} entries, matrix has {self.shape[0]} rows")
@@ -125,8 +140,6 @@ class ResidualGradientKernel:
         partial = np.empty((n_blocks, self.active.size), np.float32)
         misfit = np.zeros(n_blocks)
         with _LAUNCH_LOCK:
-            _residual_gradient_blocks(self.indptr, self.cols, self.data, np.ascontiguousarray(x[self.active]), b, w,
-                                      self._starts, partial, misfit)
-        gradient = np.zeros(self.shape[1], np.float32)
-        gradient[self.active] = partial.sum(axis=0, dtype=np.float64)
-        return gradient, float(misfit.sum())
+            _residual_gradient_blocks(self.indptr, self.cols, self.data, x_active, b, w, self._starts, partial,
+                                      misfit)
+        return partial.sum(axis=0, dtype=np.float64).astype(np.float32), float(misfit.sum())

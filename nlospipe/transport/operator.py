@@ -615,23 +615,69 @@ class SparseTransport(MatrixLinop):
         """``(P^T W (W P x - b), ||W P x - b||^2)`` with ``W = diag(weights)`` (``weights``
         broadcast to ``oshape``; None: the identity), one pass over ``P``
         (:class:`~nlospipe.transport.gradient_kernel.ResidualGradientKernel`)."""
-        from nlospipe.transport.gradient_kernel import ResidualGradientKernel
-
-        if self._gradient is None:
-            self._gradient = ResidualGradientKernel(self.matrix)
-        flat = None
-        if weights is not None:
-            if self._weights[0] is not weights:  # the same weights every iteration: flatten once
-                self._weights = (weights, np.ascontiguousarray(np.broadcast_to(weights, self.oshape),
-                                                               np.float32).ravel())
-            flat = self._weights[1]
         x = np.asarray(x)
         if x.shape != self.ishape:
             raise ValueError(f"SparseTransport: input shape {x.shape} != ishape {self.ishape}")
         if b is not None and np.shape(b) != self.oshape:
             raise ValueError(f"SparseTransport: data shape {np.shape(b)} != oshape {self.oshape}")
-        gradient, misfit = self._gradient(x, b, flat)
+        gradient, misfit = self.gradient_kernel(x, b, self._flat_weights(weights))
         return gradient.reshape(self.ishape), misfit
+
+    @property
+    def gradient_kernel(self):
+        """The one-pass :class:`~nlospipe.transport.gradient_kernel.ResidualGradientKernel` of
+        ``P``, made on first use."""
+        from nlospipe.transport.gradient_kernel import ResidualGradientKernel
+
+        if self._gradient is None:
+            self._gradient = ResidualGradientKernel(self.matrix)
+        return self._gradient
+
+    def _flat_weights(self, weights) -> np.ndarray | None:
+        """``weights`` broadcast to ``oshape`` and flattened (float32), once for the same array."""
+        if weights is None:
+            return None
+        if self._weights[0] is not weights:  # the same weights every iteration: flatten once
+            self._weights = (weights, np.ascontiguousarray(np.broadcast_to(weights, self.oshape), np.float32).ravel())
+        return self._weights[1]
+
+    def on_active(self):
+        """As :meth:`Linop.on_active`: ``P`` on the voxels that have a non-zero
+        (:class:`ActiveTransport`), with their flat indices."""
+        return ActiveTransport(self), self.gradient_kernel.active
+
+
+class ActiveTransport(Linop):
+    """A :class:`SparseTransport` ``P`` on its active voxels only (``S``, those with a non-zero):
+    ishape ``(|S|,)``, oshape ``(N, T)``. Its one-pass gradient reads and writes ``|S|`` floats
+    (:meth:`~nlospipe.transport.gradient_kernel.ResidualGradientKernel.on_active`), where ``P``'s
+    own scatters them into the whole volume; forward and adjoint go through ``P``."""
+
+    def __init__(self, transport: SparseTransport):
+        self.transport = transport
+        self.active = transport.gradient_kernel.active
+        super().__init__(transport.oshape, (self.active.size,), np.float32)
+
+    def _forward(self, x):
+        volume = np.zeros(self.transport.isize, np.float32)
+        volume[self.active] = x
+        return self.transport.forward(volume.reshape(self.transport.ishape))
+
+    def _adjoint(self, y):
+        return self.transport.adjoint(y).reshape(-1)[self.active]
+
+    def residual_gradient(self, x, b=None):
+        """``(P_S^T (P_S x - b), ||P_S x - b||^2)`` in one pass (``b`` None: 0)."""
+        return self.weighted_residual_gradient(x, b, None)
+
+    def weighted_residual_gradient(self, x, b, weights):
+        """As :meth:`SparseTransport.weighted_residual_gradient`, on the active voxels."""
+        x = np.asarray(x)
+        if x.shape != self.ishape:
+            raise ValueError(f"ActiveTransport: input shape {x.shape} != ishape {self.ishape}")
+        if b is not None and np.shape(b) != self.oshape:
+            raise ValueError(f"ActiveTransport: data shape {np.shape(b)} != oshape {self.oshape}")
+        return self.transport.gradient_kernel.on_active(x, b, self.transport._flat_weights(weights))
 
 
 def bin_major_transpose(matrix: sp.csr_matrix, n_pixels: int, n_bins: int) -> sp.csr_matrix:

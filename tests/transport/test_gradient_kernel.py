@@ -137,3 +137,67 @@ def test_threads_do_not_change_the_result_beyond_rounding():
     finally:
         numba.set_num_threads(before)
     assert np.linalg.norm(one - many) <= 1e-6 * np.linalg.norm(one)
+
+
+def test_the_gradient_on_active_columns_is_the_full_one_restricted():
+    m = _matrix(400, 60, 0.1, seed=12, empty_cols=(3, 40))
+    kernel = ResidualGradientKernel(m)
+    assert 3 not in kernel.active and 40 not in kernel.active
+    rng = np.random.default_rng(13)
+    x = rng.standard_normal(60).astype(np.float32)
+    x[[3, 40]] = 0
+    b = rng.standard_normal(400).astype(np.float32)
+    w = rng.uniform(0.1, 1.0, 400).astype(np.float32)
+    full, full_misfit = kernel(x, b, w)
+    part, part_misfit = kernel.on_active(x[kernel.active], b, w)
+    assert part.shape == (58,) and np.array_equal(part, full[kernel.active])
+    assert part_misfit == full_misfit
+    with pytest.raises(ValueError, match="60 entries, the matrix has 58 active columns"):
+        kernel.on_active(x, b, w)
+
+
+def test_active_transport_is_the_operator_on_its_active_voxels():
+    from nlospipe.solvers.linop import dot_test
+    from nlospipe.transport.operator import ActiveTransport
+
+    op = _transport(seed=14)
+    rng = np.random.default_rng(15)
+    w = rng.uniform(0.2, 1.0, op.oshape).astype(np.float32)
+    d = rng.uniform(0.5, 2.0, op.ishape).astype(np.float32)
+    chain = Compose([Compose([Multiply(op.oshape, w), op]), Multiply(op.ishape, d)])
+    restricted, active = chain.on_active()
+    assert active.size == op.isize - 1 and 2 not in active  # the empty column is left out
+    x = np.zeros(op.ishape, np.float32)
+    x.reshape(-1)[active] = rng.standard_normal(active.size)
+    b = rng.standard_normal(op.oshape).astype(np.float32)
+    full, full_misfit = chain.residual_gradient(x, b)
+    part, part_misfit = restricted.residual_gradient(x.reshape(-1)[active], b)
+    assert restricted.ishape == (active.size,)
+    assert np.allclose(part, full.reshape(-1)[active], rtol=1e-6, atol=1e-7 * np.abs(full).max())
+    assert part_misfit == pytest.approx(full_misfit, rel=1e-6)
+    assert np.allclose(restricted.forward(x.reshape(-1)[active]), chain.forward(x), rtol=1e-6, atol=1e-7)
+    transport, _ = op.on_active()
+    assert isinstance(transport, ActiveTransport) and dot_test(transport) < 1e-5
+    with pytest.raises(ValueError, match="input shape"):
+        transport.residual_gradient(np.zeros(op.isize, np.float32))
+    # an operator without the form: the chain has none either
+    plain = Compose([Multiply(op.oshape, w), MatrixLinop(op.matrix, oshape=op.oshape, ishape=op.ishape)])
+    assert plain.on_active() is None and Compose([plain, Multiply(op.ishape, d)]).on_active() is None
+
+
+def test_nnls_iterates_on_the_active_voxels_only(monkeypatch):
+    op = _transport(seed=16)
+    rng = np.random.default_rng(17)
+    truth = np.maximum(rng.standard_normal(op.ishape), 0).astype(np.float32)
+    data = op.forward(truth).astype(np.float32)
+    norms = np.sqrt(np.asarray((op.matrix.multiply(op.matrix)).sum(axis=0)).ravel()).reshape(op.ishape)
+
+    def whole_volume(*_):
+        raise AssertionError("NNLS called the whole-volume gradient")
+
+    monkeypatch.setattr(ResidualGradientKernel, "__call__", whole_volume)
+    result = solve_nnls(op, data, norms, NNLSSettings(max_iter=30, tol=0.0))
+    assert result.volume.shape == op.ishape and result.volume[0, 0, 2] == 0
+    generic = solve_nnls(MatrixLinop(op.matrix, oshape=op.oshape, ishape=op.ishape), data, norms,
+                         NNLSSettings(max_iter=30, tol=0.0))
+    assert np.allclose(result.volume, generic.volume, rtol=1e-3, atol=1e-4 * float(np.abs(generic.volume).max()))
