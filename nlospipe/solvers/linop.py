@@ -83,11 +83,12 @@ class Linop:
         return self.adjoint(residual), float(np.linalg.norm(np.asarray(residual, np.float64))) ** 2
 
     def on_active(self) -> "tuple[Linop, np.ndarray] | None":
-        """``(A_S, S)``: the operator on its active input entries ``S`` (flat indices of ``ishape``,
-        the entries whose column of ``A`` is not zero), ``A_S x_S = A x`` for any ``x`` that is
-        ``x_S`` on ``S`` and 0 elsewhere, with input shape ``(|S|,)``. A solver whose iterate stays
-        0 off ``S`` can then iterate on ``|S|`` entries instead of the whole volume. None (the
-        default) when the operator has no such form."""
+        """``(A_S, S)``: the operator on its active input entries ``S`` (flat indices of ``ishape``:
+        every entry whose column of ``A`` is not zero, and perhaps some whose column is, such as a
+        column of stored zeros), ``A_S x_S = A x`` for any ``x`` that is ``x_S`` on ``S`` and 0
+        elsewhere, with input shape ``(|S|,)``. A solver whose iterate stays 0 off ``S`` can then
+        iterate on ``|S|`` entries instead of the whole volume. None (the default) when the
+        operator has no such form."""
         return None
 
     @property
@@ -175,6 +176,7 @@ class Compose(Linop):
             if left.ishape != right.oshape:
                 raise ValueError(f"cannot compose {left} with {right}: shapes differ")
         self.ops = ops
+        self._folded_cache = None
         super().__init__(ops[0].oshape, ops[-1].ishape, ops[0].dtype)
 
     def _forward(self, x):
@@ -187,38 +189,59 @@ class Compose(Linop):
             y = op.adjoint(y)
         return y
 
+    def _folded(self) -> tuple[list[Linop], Linop | None]:
+        """The chain with nested compositions flattened and neighbouring :class:`Multiply` merged
+        into one (so ``E (W P) D``, empty patches on noise weights, reads as ``(E W) P D``), and
+        the chain without its last operator; formed once (the operators are fixed)."""
+        if self._folded_cache is None:
+            ops: list[Linop] = []
+            for op in self.ops:
+                for inner in (op._folded()[0] if isinstance(op, Compose) else [op]):
+                    if (ops and isinstance(inner, Multiply) and isinstance(ops[-1], Multiply)
+                            and inner.ishape == ops[-1].ishape):
+                        ops[-1] = Multiply(inner.ishape, ops[-1].weights * inner.weights, ops[-1].dtype)
+                    else:
+                        ops.append(inner)
+            head = None if len(ops) < 2 else ops[0] if len(ops) == 2 else Compose(ops[:-1])
+            self._folded_cache = (ops, head)
+        return self._folded_cache
+
     def residual_gradient(self, x, b=None):
-        """As :meth:`Linop.residual_gradient`, passed down to an operator that does it in one pass:
-        a :class:`Multiply` applied first (``A D``) is folded into the input and the gradient, and
-        a :class:`Multiply` applied last (``W A``) goes to the operator's
-        ``weighted_residual_gradient`` when it has one."""
-        if len(self.ops) > 1 and isinstance(self.ops[-1], Multiply):
-            scale = self.ops[-1].weights
-            inner = self.ops[0] if len(self.ops) == 2 else Compose(self.ops[:-1])
-            gradient, misfit = inner.residual_gradient(np.asarray(x) * scale, b)
+        """As :meth:`Linop.residual_gradient`, passed down to an operator that does it in one pass
+        (on the chain of :meth:`_folded`): a :class:`Multiply` applied first (``A D``) is folded
+        into the input and the gradient, and a :class:`Multiply` applied last (``W A``) goes to
+        the operator's ``weighted_residual_gradient`` when it has one."""
+        ops, head = self._folded()
+        if len(ops) == 1:
+            return ops[0].residual_gradient(x, b)
+        if isinstance(ops[-1], Multiply):
+            scale = ops[-1].weights
+            gradient, misfit = head.residual_gradient(np.asarray(x) * scale, b)
             return (gradient * scale).astype(self.dtype, copy=False), misfit
-        if len(self.ops) == 2 and isinstance(self.ops[0], Multiply) and hasattr(self.ops[1], "weighted_residual_gradient"):
-            return self.ops[1].weighted_residual_gradient(x, b, self.ops[0].weights)
+        if len(ops) == 2 and isinstance(ops[0], Multiply) and hasattr(ops[1], "weighted_residual_gradient"):
+            return ops[1].weighted_residual_gradient(x, b, ops[0].weights)
         return super().residual_gradient(x, b)
 
     def on_active(self):
-        """As :meth:`Linop.on_active`, for the two forms :meth:`residual_gradient` folds: ``A D``
-        (the column scales ``D`` taken on the active entries) and ``W A``, with ``A`` an operator
-        that has the form itself."""
-        if len(self.ops) > 1 and isinstance(self.ops[-1], Multiply):
-            inner = self.ops[0] if len(self.ops) == 2 else Compose(self.ops[:-1])
-            restricted = inner.on_active()
+        """As :meth:`Linop.on_active`, for the forms :meth:`residual_gradient` folds: ``A D`` (the
+        column scales ``D`` taken on the active entries) and ``W A``, with ``A`` an operator that
+        has the form itself."""
+        ops, head = self._folded()
+        if len(ops) == 1:
+            return ops[0].on_active()
+        if isinstance(ops[-1], Multiply):
+            restricted = head.on_active()
             if restricted is None:
                 return None
             op, active = restricted
-            scale = np.broadcast_to(self.ops[-1].weights, self.ishape).reshape(-1)[active]
-            return Compose([op, Multiply(op.ishape, scale, self.dtype)]), active
-        if len(self.ops) == 2 and isinstance(self.ops[0], Multiply):
-            restricted = self.ops[1].on_active()
+            scale = np.broadcast_to(ops[-1].weights, ops[-1].ishape).reshape(-1)[active]
+            return Compose([op, Multiply(op.ishape, scale, ops[-1].dtype)]), active
+        if len(ops) == 2 and isinstance(ops[0], Multiply):
+            restricted = ops[1].on_active()
             if restricted is None:
                 return None
             op, active = restricted
-            return Compose([self.ops[0], op]), active
+            return Compose([ops[0], op]), active
         return None
 
 

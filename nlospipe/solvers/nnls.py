@@ -21,9 +21,10 @@ the iteration is monotone in practice. Stops when ``||w_k - w_{k-1}|| <= tol ||w
 
 The iterate stays 0 on the zero columns of ``A``, so where ``A`` says which columns those are
 (:meth:`~nlospipe.solvers.linop.Linop.on_active`: the stored transport's active voxels, with its
-row weights and column scales) the loop runs on the others alone, and nothing of the whole
-volume's size is read or written per iteration. The iterates are the same (the validation
-volumes came out bit-identical). On the validation ``letters`` (180 000 voxels, 2-5 thousand of
+row weights, column scales and the zeros of empty patches) the loop runs on the others alone,
+and nothing of the whole volume's size is read or written per iteration. The iterates are the
+same where ``column_norms`` are 0 on ``A``'s empty columns, as ``reconstruct``'s exact norms are
+(the validation volumes came out bit-identical). On the validation ``letters`` (180 000 voxels, 2-5 thousand of
 them active) the time per iteration outside the compiled product fell from 2.1 to 0.5 ms (cProfile
 of both solves, 289 products).
 

@@ -201,3 +201,40 @@ def test_nnls_iterates_on_the_active_voxels_only(monkeypatch):
     generic = solve_nnls(MatrixLinop(op.matrix, oshape=op.oshape, ishape=op.ishape), data, norms,
                          NNLSSettings(max_iter=30, tol=0.0))
     assert np.allclose(result.volume, generic.volume, rtol=1e-3, atol=1e-4 * float(np.abs(generic.volume).max()))
+
+
+@pytest.mark.parametrize("l1_weight", [0.0, 0.05])
+def test_nnls_on_the_active_voxels_gives_the_same_iterates_as_on_the_whole_volume(monkeypatch, l1_weight):
+    op = _transport(seed=18)
+    rng = np.random.default_rng(19)
+    truth = np.maximum(rng.standard_normal(op.ishape), 0).astype(np.float32)
+    weights = rng.uniform(0.5, 1.0, op.oshape).astype(np.float32)
+    data = (weights * op.forward(truth)).astype(np.float32)
+    norms = np.sqrt(np.asarray((op.matrix.multiply(op.matrix)).sum(axis=0)).ravel()).reshape(op.ishape)
+    settings = NNLSSettings(max_iter=40, tol=1e-4, l1_weight=l1_weight)
+    restricted = solve_nnls(Compose([Multiply(op.oshape, weights), op]), data, norms, settings)
+    monkeypatch.setattr(SparseTransport, "on_active", lambda self: None)
+    whole = solve_nnls(Compose([Multiply(op.oshape, weights), op]), data, norms, settings)
+    assert np.array_equal(restricted.volume, whole.volume)
+    assert len(restricted.history) == len(whole.history)
+    assert restricted.operator_norm == whole.operator_norm
+
+
+def test_empty_patches_on_noise_weights_fold_into_one_pass():
+    """``E (W P)``, as ``load_problem`` builds it when some patches are empty: one weight array."""
+    op = _transport(seed=20)
+    rng = np.random.default_rng(21)
+    w = rng.uniform(0.5, 1.0, op.oshape).astype(np.float32)
+    e = np.ones(op.oshape, np.float32)
+    e[2] = 0  # an empty patch
+    chain = Compose([Multiply(op.oshape, e), Compose([Multiply(op.oshape, w), op])])
+    x = rng.standard_normal(op.ishape).astype(np.float32)
+    b = rng.standard_normal(op.oshape).astype(np.float32)
+    gradient, misfit = chain.residual_gradient(x, b)
+    dense = op.matrix.toarray().astype(np.float64)
+    r = (e * w).ravel() * (dense @ x.ravel()) - b.ravel()
+    assert np.allclose(gradient.ravel(), dense.T @ ((e * w).ravel() * r), rtol=1e-4, atol=1e-5 * np.abs(gradient).max())
+    assert misfit == pytest.approx(float(r @ r), rel=1e-5)
+    norms = np.sqrt(np.asarray((op.matrix.multiply(op.matrix)).sum(axis=0)).ravel()).reshape(op.ishape)
+    solve_nnls(chain, (e * w * op.forward(np.abs(x))).astype(np.float32), norms, NNLSSettings(max_iter=5))
+    assert op._matrix_t is None  # neither the gradient nor NNLS took the two-product path
