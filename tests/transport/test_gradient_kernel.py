@@ -238,3 +238,21 @@ def test_empty_patches_on_noise_weights_fold_into_one_pass():
     norms = np.sqrt(np.asarray((op.matrix.multiply(op.matrix)).sum(axis=0)).ravel()).reshape(op.ishape)
     solve_nnls(chain, (e * w * op.forward(np.abs(x))).astype(np.float32), norms, NNLSSettings(max_iter=5))
     assert op._matrix_t is None  # neither the gradient nor NNLS took the two-product path
+
+
+@pytest.mark.parametrize("scale", ["array", "broadcast", "scalar"])
+def test_three_operator_chains_and_broadcast_column_scales_restrict_exactly(scale):
+    op = _transport(seed=22)
+    rng = np.random.default_rng(23)
+    w = rng.uniform(0.2, 1.0, op.oshape).astype(np.float32)
+    d = {"array": rng.uniform(0.5, 2.0, op.ishape), "broadcast": rng.uniform(0.5, 2.0, (op.ishape[0], 1, 1)),
+         "scalar": np.float32(1.7)}[scale]
+    chain = Compose([Multiply(op.oshape, w), op, Multiply(op.ishape, d)])
+    restricted, active = chain.on_active()
+    x = np.zeros(op.ishape, np.float32)
+    x.reshape(-1)[active] = rng.standard_normal(active.size)
+    b = rng.standard_normal(op.oshape).astype(np.float32)
+    full, full_misfit = chain.residual_gradient(x, b)
+    part, part_misfit = restricted.residual_gradient(x.reshape(-1)[active], b)
+    assert np.array_equal(part, full.reshape(-1)[active]) and part_misfit == full_misfit
+    assert not np.any(np.delete(full.reshape(-1), active))  # nothing off the active voxels
