@@ -40,7 +40,6 @@ from nlospipe.transport.kernels import _LAUNCH_LOCK, balanced_row_blocks
 
 U16_MAX_COLUMNS = np.iinfo(np.uint16).max + 1
 """Active columns up to which the renumbered column indices are stored as uint16."""
-_RENUMBER_CHUNK = 1 << 22
 
 
 @njit(parallel=True, cache=True, nogil=True, fastmath={"reassoc", "contract"})
@@ -65,6 +64,23 @@ def _residual_gradient_blocks(indptr, cols, data, x, b, w, block_starts, partial
         misfit[k] = total
 
 
+@njit(cache=True, nogil=True)
+def _columns_present(indices, n_cols):  # pragma: no cover
+    """Whether each of ``n_cols`` columns holds a non-zero (one pass over the column indices)."""
+    present = np.zeros(n_cols, np.bool_)
+    for j in range(indices.size):
+        present[indices[j]] = True
+    return present
+
+
+@njit(parallel=True, cache=True, nogil=True)
+def _renumber_into(indices, renumber, out):  # pragma: no cover
+    """``out[j] = renumber[indices[j]]``: the column indices in the active numbering (in place of
+    numpy's gather, which took four times as long on 36 M non-zeros)."""
+    for j in prange(indices.size):
+        out[j] = renumber[indices[j]]
+
+
 class ResidualGradientKernel:
     """``(A^T W (W A x - b), ||W A x - b||^2)`` for a CSR matrix ``A`` (float32), in one pass.
 
@@ -87,16 +103,14 @@ class ResidualGradientKernel:
         if matrix.dtype != np.float32:
             raise TypeError(f"ResidualGradientKernel needs float32 values, got {matrix.dtype}")
         self.shape = tuple(int(s) for s in matrix.shape)
-        present = np.zeros(self.shape[1], bool)
-        present[matrix.indices] = True
-        self.active = np.flatnonzero(present)
+        with _LAUNCH_LOCK:
+            self.active = np.flatnonzero(_columns_present(matrix.indices, self.shape[1]))
         dtype = np.uint16 if self.active.size <= U16_MAX_COLUMNS else np.int32
         renumber = np.zeros(self.shape[1], dtype)
         renumber[self.active] = np.arange(self.active.size)
         self.cols = np.empty(matrix.indices.size, dtype)
-        for start in range(0, matrix.indices.size, _RENUMBER_CHUNK):  # no temporary of nnz int64
-            stop = start + _RENUMBER_CHUNK
-            np.take(renumber, matrix.indices[start:stop], out=self.cols[start:stop])
+        with _LAUNCH_LOCK:
+            _renumber_into(matrix.indices, renumber, self.cols)
         self.data = np.ascontiguousarray(matrix.data)
         self.indptr = np.ascontiguousarray(matrix.indptr)
         self._n_blocks = n_blocks
