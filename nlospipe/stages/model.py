@@ -38,7 +38,7 @@ from nlospipe.rig.geometry import WallMap, laser_spot_normal, valid_pixel_mask, 
 from nlospipe.simulator.radiometry import signal_constant, vignetting
 from nlospipe.transport.support_kernels import geometry_reach
 from nlospipe.transport.operator import (ProceduralTransport, SparseTransport, TimeBins, TransportGeometry,
-                                         build_linear_transpose, build_sparse, estimate_sparse_bytes)
+                                         build_sparse, estimate_sparse_bytes)
 
 
 @dataclass(frozen=True)
@@ -362,8 +362,9 @@ def _build(geom: TransportGeometry, cache: Path | None, info: dict, progress):
             last[0] = done
 
         matrix = build_sparse(geom, progress=report)
-    matrix_t = build_linear_transpose(geom) if geom.kernel == "linear" else None
-    op = SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape, matrix_t=matrix_t)
+    # P^T (for ADMM's adjoint) is built on first use: NNLS takes one pass over P and never needs it
+    op = SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape,
+                         transpose_geom=geom if geom.kernel == "linear" else None)
     if cache is not None:
         from nlospipe.stores.store import create_store
 

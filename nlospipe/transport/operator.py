@@ -557,8 +557,11 @@ class SparseTransport(MatrixLinop):
         Passed to :func:`build_sparse`.
     matrix_t
         ``P^T`` in bin-major order when the caller has it (:func:`build_linear_transpose`); else it
-        is formed from ``matrix`` (:func:`bin_major_transpose`). Built directly for a geometry with
-        the linear kernel when ``chunk_pixels`` is None (P from the compiled loops too).
+        is formed on first use, from ``matrix`` (:func:`bin_major_transpose`) or from the geometry.
+    transpose_geom
+        The geometry (linear kernel) that ``matrix`` was built from by the compiled loops: ``P^T``
+        is then built from it on first use (:func:`build_linear_transpose`, the same taps). Implied
+        for a geometry with the linear kernel when ``chunk_pixels`` is None.
 
     Forward and adjoint run :class:`~nlospipe.transport.kernels.CsrKernel` (numba, all
     threads, float32 accumulation) on ``matrix`` and on the CSR matrix of its transpose, the
@@ -569,13 +572,18 @@ class SparseTransport(MatrixLinop):
     """
 
     def __init__(self, geom_or_matrix, oshape=None, ishape=None, chunk_pixels: int | None = None,
-                 progress: Callable[[int, int], None] | None = None, matrix_t: sp.csr_matrix | None = None):
+                 progress: Callable[[int, int], None] | None = None, matrix_t: sp.csr_matrix | None = None,
+                 transpose_geom: TransportGeometry | None = None):
+        # P^T from the geometry's compiled loops (the same taps as the compiled P), when it is needed
+        if transpose_geom is not None and transpose_geom.kernel != "linear":
+            raise ValueError(f"SparseTransport: transpose_geom needs the linear kernel, not {transpose_geom.kernel!r}")
+        self._transpose_geom = transpose_geom
         if isinstance(geom_or_matrix, TransportGeometry):
             self.geom = geom_or_matrix
             matrix = build_sparse(geom_or_matrix, chunk_pixels=chunk_pixels, progress=progress)
             oshape, ishape = geom_or_matrix.oshape, geom_or_matrix.ishape
-            if geom_or_matrix.kernel == "linear" and chunk_pixels is None and matrix_t is None:
-                matrix_t = build_linear_transpose(geom_or_matrix)  # the same taps as the compiled P
+            if geom_or_matrix.kernel == "linear" and chunk_pixels is None:
+                self._transpose_geom = geom_or_matrix
         else:
             self.geom = None
             matrix = sp.csr_matrix(geom_or_matrix)
@@ -593,9 +601,14 @@ class SparseTransport(MatrixLinop):
 
     @property
     def matrix_t(self) -> sp.csr_matrix:
-        """``P^T`` in bin-major column order (:func:`bin_major_transpose`), formed on first use."""
+        """``P^T`` in bin-major column order (:func:`bin_major_transpose`), formed on first use:
+        by :func:`build_linear_transpose` for a geometry with the linear kernel, else from
+        ``matrix``."""
         if self._matrix_t is None:
-            self._matrix_t = bin_major_transpose(self.matrix, *self.oshape)
+            if self._transpose_geom is not None:
+                self._matrix_t = build_linear_transpose(self._transpose_geom)
+            else:
+                self._matrix_t = bin_major_transpose(self.matrix, *self.oshape)
         return self._matrix_t
 
     def _forward(self, x):

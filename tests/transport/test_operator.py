@@ -583,3 +583,23 @@ def test_the_directly_built_transpose_equals_the_transpose_of_p(window):
     np.testing.assert_allclose(op.adjoint(y).ravel(), matrix.T @ y.ravel(), rtol=1e-4, atol=1e-5 * np.abs(matrix.data).max())
     with pytest.raises(ValueError, match="no compiled transpose"):
         build_linear_transpose(make_geom("gaussian", bins=WINDOWS[window], wall_points=_wall_points(5, 4)))
+
+
+def test_the_stage_operator_builds_its_transpose_only_for_an_adjoint():
+    """build_operator (the stages' P) leaves P^T to the first adjoint, built then from the
+    geometry's compiled loops: NNLS, which takes one pass over P, never pays for it."""
+    from nlospipe.stages.model import build_operator
+
+    geom = make_geom("linear", bins=WINDOWS[sorted(WINDOWS)[0]], wall_points=_wall_points(5, 4))
+    op, _ = build_operator(geom)
+    assert op._matrix_t is None
+    y = np.random.default_rng(5).standard_normal(op.oshape).astype(np.float32)
+    np.testing.assert_allclose(op.adjoint(y).ravel(), op.matrix.T @ y.ravel(), rtol=1e-4,
+                               atol=1e-5 * np.abs(op.matrix.data).max())
+    got = op.matrix_t.copy()
+    got.sort_indices()
+    np.testing.assert_array_equal(got.indices, bin_major_transpose(op.matrix, geom.n_pixels, geom.n_bins).indices)
+    with pytest.raises(ValueError, match="linear kernel"):
+        SparseTransport(op.matrix, oshape=op.oshape, ishape=op.ishape,
+                        transpose_geom=make_geom("gaussian", bins=WINDOWS[sorted(WINDOWS)[0]],
+                                                 wall_points=_wall_points(5, 4)))
