@@ -439,7 +439,8 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             progress.note(cache_note)
             if not operator_cache.writable(cache):
                 cache = None
-    p_op, op_info = model.build_operator(geom, settings.operator, cache, settings.max_memory_gb, progress)
+    p_op, op_info = model.build_operator(geom, settings.operator, cache, settings.max_memory_gb, progress,
+                                         transpose=choose_solver(settings.solver, substeps) == "admm")
     info["operator"] = op_info
     # an empty patch (all pixels masked) gets zero weight: zero its data and its rows
     weights = (counts > 0).astype(np.float32)

@@ -603,3 +603,21 @@ def test_the_stage_operator_builds_its_transpose_only_for_an_adjoint():
         SparseTransport(op.matrix, oshape=op.oshape, ishape=op.ishape,
                         transpose_geom=make_geom("gaussian", bins=WINDOWS[sorted(WINDOWS)[0]],
                                                  wall_points=_wall_points(5, 4)))
+
+
+def test_the_memory_check_counts_the_transpose_only_for_a_solver_that_applies_it():
+    """build_operator refuses above --max-memory: twice the matrix for ADMM (P and P^T), 1.5 times
+    for NNLS (P and the gradient kernel's renumbered indices)."""
+    from nlospipe.errors import NlosError
+    from nlospipe.stages.model import ONE_PASS_MEMORY_FACTOR, build_operator
+    from nlospipe.transport.operator import estimate_sparse_bytes
+
+    geom = make_geom("linear", bins=WINDOWS[sorted(WINDOWS)[0]], wall_points=_wall_points(5, 4))
+    matrix_gb = estimate_sparse_bytes(geom) / 1e9
+    between = 0.5 * (ONE_PASS_MEMORY_FACTOR + 2.0) * matrix_gb
+    op, _ = build_operator(geom, max_memory_gb=between, transpose=False)
+    assert op.matrix.nnz > 0
+    with pytest.raises(NlosError, match="above --max-memory"):
+        build_operator(geom, max_memory_gb=between, transpose=True)
+    with pytest.raises(NlosError, match="above --max-memory"):
+        build_operator(geom, max_memory_gb=0.99 * ONE_PASS_MEMORY_FACTOR * matrix_gb, transpose=False)
