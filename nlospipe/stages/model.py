@@ -309,20 +309,21 @@ def _load_cached(path: Path, geom: TransportGeometry):
     return SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape)
 
 
-ONE_PASS_MEMORY_FACTOR = 1.5
-"""Memory of a solve that reads ``P`` in one pass (NNLS), over the CSR matrix's own: its 8 bytes a
-non-zero plus the gradient kernel's renumbered column indices (2 or 4 bytes,
-:mod:`nlospipe.transport.gradient_kernel`), counted at 4."""
+ONE_PASS_MEMORY_FACTOR = 0.5
+"""Memory of the one-pass gradient kernel (:mod:`nlospipe.transport.gradient_kernel`) over the CSR
+matrix's own 8 bytes a non-zero: its renumbered column indices, 2 or 4 bytes, counted at 4."""
 
 
 def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Path | None = None,
-                   max_memory_gb: float = 8.0, progress=QUIET, transpose: bool = True):
+                   max_memory_gb: float = 8.0, progress=QUIET, transpose: bool = True, one_pass: bool = False):
     """``P`` as a linear operator: ``form`` is ``"sparse"`` (cached CSR) or ``"procedural"``.
 
     The sparse form first estimates its memory; above ``max_memory_gb`` it refuses with
-    an error that suggests the procedural form or a coarser grid. ``transpose``: the solver
-    applies ``P^T`` as well (ADMM), which doubles the matrix's memory; False for a solver that
-    reads ``P`` in one pass (NNLS, :data:`ONE_PASS_MEMORY_FACTOR`). With ``cache_dir`` the
+    an error that suggests the procedural form or a coarser grid. What the solve will hold
+    besides the matrix: ``transpose``, ``P^T`` (ADMM, or a data term ``C P`` or ``B P``: once more
+    the matrix); ``one_pass``, the one-pass gradient kernel (a data term that is ``P`` itself with
+    row weights: :data:`ONE_PASS_MEMORY_FACTOR` of the matrix). NNLS on a transient with its
+    weights holds ``1.5`` times the matrix, ADMM there ``2.5``, a capture's solve ``2``. With ``cache_dir`` the
     matrix is stored as ``P-<hash>.zarr`` there and reused while the geometry hash matches.
     Returns ``(operator, info)`` with ``info`` a dict for the volume store's record.
     """
@@ -335,12 +336,12 @@ def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Pat
         raise SettingsError(f"operator form must be 'sparse' or 'procedural', got {form!r}")
     estimate = estimate_sparse_bytes(geom)
     info["estimated_bytes"] = int(estimate)
-    # ADMM keeps the matrix and its transpose; NNLS the matrix and the renumbered indices
-    factor = 2.0 if transpose else ONE_PASS_MEMORY_FACTOR
+    factor = 1.0 + (1.0 if transpose else 0.0) + (ONE_PASS_MEMORY_FACTOR if one_pass else 0.0)
     need_gb = factor * estimate / 1e9
+    held = [name for name, on in (("its transpose", transpose), ("the gradient kernel's indices", one_pass)) if on]
     progress.note(f"operator P: {geom.n_pixels} patches x {geom.n_bins} bins x {info['active_voxels']} voxels, "
                   f"estimated {estimate / 1e9:.2f} GB (x{factor:g} in the solve"
-                  f"{' with its transpose' if transpose else ''})")
+                  f"{' with ' + ' and '.join(held) if held else ''})")
     if need_gb > max_memory_gb:
         raise NlosError(f"the sparse operator needs about {need_gb:.1f} GB, above --max-memory {max_memory_gb:g} GB; "
                         f"use --operator procedural (matrix-free, slower) or a coarser grid (--voxel-size) "

@@ -439,15 +439,19 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             progress.note(cache_note)
             if not operator_cache.writable(cache):
                 cache = None
+    time_model = None if correlation is not None else transient_time_model(source, settings, rig, time_ns, reach.bins)
+    # the memory the solve holds: a data term that is P itself (with row weights) is read in one
+    # pass (the gradient kernel's indices); C P or a time model after P, and ADMM, apply P^T too
+    one_pass = time_model is not None and time_model.after_p is None
     p_op, op_info = model.build_operator(geom, settings.operator, cache, settings.max_memory_gb, progress,
-                                         transpose=choose_solver(settings.solver, substeps) == "admm")
+                                         transpose=not one_pass or choose_solver(settings.solver, substeps) == "admm",
+                                         one_pass=one_pass)
     info["operator"] = op_info
     # an empty patch (all pixels masked) gets zero weight: zero its data and its rows
     weights = (counts > 0).astype(np.float32)
     data_op: Linop = p_op
     row_weights = None
     if correlation is None:
-        time_model = transient_time_model(source, settings, rig, time_ns, reach.bins)
         info["time_model"] = time_model.name
         if time_model.blur_fwhm_ns is not None:
             info["time_blur_fwhm_ns"] = time_model.blur_fwhm_ns
@@ -533,7 +537,7 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     pixel_bin = settings.pixel_bin or model.auto_bin(rig, fine.voxel_size[0], wall)
     problem = load_problem(input_path, calibration_path,
                            replace(settings, voxel_size_m=coarse_edge, pixel_bin=pixel_bin, coarse_factor=1,
-                                   depth_substeps=1), progress)
+                                   depth_substeps=1, solver="admm"), progress)  # the coarse solve is ADMM's
     with progress.task(f"coarse solve ({coarse_edge * 100:g} cm voxels)", total=solver.irl1_rounds * solver.max_iter) as advance:
         result = solve_irl1(problem.data_op, problem.data, solver, callback=lambda record: advance(1),
                             column_norms=problem.column_norms)

@@ -17,9 +17,9 @@ block adds into its own copy of ``g`` (``threads x n`` floats); the copies are s
 end. ``g`` and ``x`` are indexed by the *active* columns only (the voxels the data support
 keeps, ``n``), renumbered ``0 .. n-1`` in the order of the matrix's column indices, so both
 vectors stay in a core's cache (``n`` = 2-30 thousand on the validation renders), and the
-renumbered indices fit 16 bits when ``n <= 65535`` (2 bytes a non-zero instead of 4).
+renumbered indices fit 16 bits when ``n <= 65536`` (2 bytes a non-zero instead of 4).
 
-Bytes streamed per gradient: ``nnz (4 + 2)`` (or ``nnz (4 + 4)`` beyond 65535 active columns)
+Bytes streamed per gradient: ``nnz (4 + 2)`` (or ``nnz (4 + 4)`` beyond 65536 active columns)
 plus ``R`` row pointers, weights and data, against ``2 nnz (4 + 4)`` for the two products.
 The transpose is no longer needed at all (``nnz (4 + 4)`` bytes of memory less).
 
@@ -69,7 +69,10 @@ def _columns_present(indices, n_cols):  # pragma: no cover
     """Whether each of ``n_cols`` columns holds a non-zero (one pass over the column indices)."""
     present = np.zeros(n_cols, np.bool_)
     for j in range(indices.size):
-        present[indices[j]] = True
+        c = indices[j]
+        if c < 0 or c >= n_cols:  # a damaged matrix: refuse rather than write outside the array
+            raise ValueError("ResidualGradientKernel: a column index lies outside the matrix")
+        present[c] = True
     return present
 
 

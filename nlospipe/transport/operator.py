@@ -593,6 +593,8 @@ class SparseTransport(MatrixLinop):
                          dtype=np.float32, transpose=False)
         if matrix_t is not None and matrix_t.shape != (self.matrix.shape[1], self.matrix.shape[0]):
             raise ValueError(f"SparseTransport: matrix_t of shape {matrix_t.shape} is not the transpose's shape")
+        if transpose_geom is not None and (transpose_geom.oshape, transpose_geom.ishape) != (self.oshape, self.ishape):
+            raise ValueError("SparseTransport: transpose_geom's shapes differ from the matrix's")
         self._matrix_t = matrix_t
         self._kernel = CsrKernel(self.matrix)
         self._kernel_t = None

@@ -132,6 +132,33 @@ def test_memory_limit_suggests_the_procedural_operator(stores):
     assert code == 1 and "procedural" in out and "GB" in out
 
 
+def test_the_memory_limit_counts_what_the_chosen_solver_holds(stores):
+    """A transient's P with its row weights: NNLS holds 1.5 times the matrix (one pass, no
+    transpose) and ADMM 2.5 (P^T and the one-pass power method's indices), so a limit between the
+    two builds for one and is refused for the other."""
+    from nlospipe.errors import NlosError
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+
+    folder, paths = stores
+    matrix_gb = load_problem(paths["transient"], None, ReconstructSettings(solver="nnls")).info["operator"][
+        "estimated_bytes"] / 1e9
+    between = 2.0 * matrix_gb
+    settings = ReconstructSettings(solver="nnls", max_memory_gb=between, orientation="off")
+    problem = load_problem(paths["transient"], None, settings)
+    assert problem.info["operator"]["nnz"] > 0
+    # and the solve indeed never forms P's transpose
+    from nlospipe.solvers.linop import Compose
+    from nlospipe.stages.reconstruct import solve_problem
+    from nlospipe.transport.operator import SparseTransport
+
+    ops = problem.data_op._folded()[0] if isinstance(problem.data_op, Compose) else [problem.data_op]
+    (transport,) = [op for op in ops if isinstance(op, SparseTransport)]
+    solve_problem(problem, settings)
+    assert transport._matrix_t is None
+    with pytest.raises(NlosError, match="above --max-memory"):
+        load_problem(paths["transient"], None, ReconstructSettings(solver="admm", max_memory_gb=between))
+
+
 def test_existing_outputs_are_kept(stores):
     folder, paths = stores
     volume = folder / "volume-keep.zarr"

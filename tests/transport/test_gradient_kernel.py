@@ -256,3 +256,10 @@ def test_three_operator_chains_and_broadcast_column_scales_restrict_exactly(scal
     part, part_misfit = restricted.residual_gradient(x.reshape(-1)[active], b)
     assert np.array_equal(part, full.reshape(-1)[active]) and part_misfit == full_misfit
     assert not np.any(np.delete(full.reshape(-1), active))  # nothing off the active voxels
+
+
+def test_a_column_index_outside_the_matrix_is_refused():
+    m = _matrix(20, 10, 0.3, seed=24)
+    m.indices[3] = 10  # damaged: beyond the last column
+    with pytest.raises(ValueError, match="outside the matrix"):
+        ResidualGradientKernel(m)

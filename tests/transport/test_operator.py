@@ -605,19 +605,18 @@ def test_the_stage_operator_builds_its_transpose_only_for_an_adjoint():
                                                  wall_points=_wall_points(5, 4)))
 
 
-def test_the_memory_check_counts_the_transpose_only_for_a_solver_that_applies_it():
-    """build_operator refuses above --max-memory: twice the matrix for ADMM (P and P^T), 1.5 times
-    for NNLS (P and the gradient kernel's renumbered indices)."""
+def test_the_memory_check_counts_what_the_solve_holds_besides_the_matrix():
+    """build_operator refuses above --max-memory: the matrix, plus its transpose where the solve
+    applies it, plus the one-pass kernel's indices where it reads P in one pass."""
     from nlospipe.errors import NlosError
     from nlospipe.stages.model import ONE_PASS_MEMORY_FACTOR, build_operator
     from nlospipe.transport.operator import estimate_sparse_bytes
 
     geom = make_geom("linear", bins=WINDOWS[sorted(WINDOWS)[0]], wall_points=_wall_points(5, 4))
     matrix_gb = estimate_sparse_bytes(geom) / 1e9
-    between = 0.5 * (ONE_PASS_MEMORY_FACTOR + 2.0) * matrix_gb
-    op, _ = build_operator(geom, max_memory_gb=between, transpose=False)
-    assert op.matrix.nnz > 0
-    with pytest.raises(NlosError, match="above --max-memory"):
-        build_operator(geom, max_memory_gb=between, transpose=True)
-    with pytest.raises(NlosError, match="above --max-memory"):
-        build_operator(geom, max_memory_gb=0.99 * ONE_PASS_MEMORY_FACTOR * matrix_gb, transpose=False)
+    for transpose, one_pass in ((False, True), (True, False), (True, True)):
+        factor = 1.0 + transpose + ONE_PASS_MEMORY_FACTOR * one_pass
+        op, _ = build_operator(geom, max_memory_gb=1.01 * factor * matrix_gb, transpose=transpose, one_pass=one_pass)
+        assert op.matrix.nnz > 0
+        with pytest.raises(NlosError, match="above --max-memory"):
+            build_operator(geom, max_memory_gb=0.99 * factor * matrix_gb, transpose=transpose, one_pass=one_pass)
