@@ -24,9 +24,9 @@ The iterate stays 0 on the zero columns of ``A``, so where ``A`` says which colu
 row weights, column scales and the zeros of empty patches) the loop runs on the others alone,
 and nothing of the whole volume's size is read or written per iteration. The iterates are the
 same where ``column_norms`` are 0 on ``A``'s empty columns, as ``reconstruct``'s exact norms are
-(the validation volumes came out bit-identical). On the validation ``letters`` (180 000 voxels, 2-5 thousand of
-them active) the time per iteration outside the compiled product fell from 2.1 to 0.5 ms (cProfile
-of both solves, 289 products).
+(the validation volumes came out bit-identical). On the validation ``letters`` (180 000 voxels,
+2-5 thousand of them active) the time per iteration outside the compiled product fell from 2.1
+to 0.5 ms (cProfile of both solves, 289 products).
 
 Scale: ``b`` is divided by ``||b||_inf`` before the solve and the result multiplied back, and
 ``theta`` is relative to ``||(A D^{-1} R)^T b||_inf`` (the weight at which ``w = 0`` is optimal), so

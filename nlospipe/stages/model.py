@@ -323,8 +323,9 @@ def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Pat
     besides the matrix: ``transpose``, ``P^T`` (ADMM, or a data term ``C P`` or ``B P``: once more
     the matrix); ``one_pass``, the one-pass gradient kernel (a data term that is ``P`` itself with
     row weights: :data:`ONE_PASS_MEMORY_FACTOR` of the matrix). NNLS on a transient with its
-    weights holds ``1.5`` times the matrix, ADMM there ``2.5``, a capture's solve ``2``. With ``cache_dir`` the
-    matrix is stored as ``P-<hash>.zarr`` there and reused while the geometry hash matches.
+    weights holds ``1.5`` times the matrix, ADMM there ``2.5``, a capture's solve ``2``. With
+    ``cache_dir`` the matrix is stored as ``P-<hash>.zarr`` there and reused while the geometry
+    hash matches.
     Returns ``(operator, info)`` with ``info`` a dict for the volume store's record.
     """
     info = {"form": form, "geometry_hash": geom.geometry_hash(), "kernel": geom.kernel,
