@@ -133,7 +133,9 @@ def time_blur_matrix(time_ns: np.ndarray, fwhm_ns: float) -> np.ndarray:
     t = np.asarray(time_ns, np.float64)
     sigma = fwhm_ns / (2.0 * np.sqrt(2.0 * np.log(2.0)))
     offset = t[:, None] - t[None, :]
-    g = np.where(np.abs(offset) <= 4 * sigma, np.exp(-0.5 * (offset / sigma) ** 2), 0.0)
+    inside = np.abs(offset) <= 4 * sigma  # the Gaussian there only: a tiny FWHM would overflow outside
+    g = np.zeros_like(offset)
+    g[inside] = np.exp(-0.5 * (offset[inside] / sigma) ** 2)
     return g / g.sum(axis=0, keepdims=True)
 
 

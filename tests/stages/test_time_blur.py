@@ -24,3 +24,14 @@ def test_blur_applied_along_time_passes_the_dot_test():
     t = 20.0 + 0.33 * np.arange(50)
     op = CorrelationLinop(time_blur_matrix(t, 1.5), patches=7)
     assert dot_test(op, np.random.default_rng(2)) < 1e-5
+
+
+def test_a_blur_far_below_the_bin_width_is_the_identity_without_overflow():
+    """A FWHM of 1e-300 ns (a fuzzed --time-blur) squares offsets of 1e300 sigma outside the window."""
+    import warnings
+
+    t = np.arange(30) * 0.1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        g = time_blur_matrix(t, 1e-300)
+    np.testing.assert_array_equal(g, np.eye(30))
