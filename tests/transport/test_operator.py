@@ -592,7 +592,7 @@ def test_the_stage_operator_builds_its_transpose_only_for_an_adjoint():
 
     geom = make_geom("linear", bins=WINDOWS[sorted(WINDOWS)[0]], wall_points=_wall_points(5, 4))
     op, _ = build_operator(geom)
-    assert op._matrix_t is None
+    assert op._matrix_t is None and op._transpose_geom is geom  # P^T will come from the compiled loops
     y = np.random.default_rng(5).standard_normal(op.oshape).astype(np.float32)
     np.testing.assert_allclose(op.adjoint(y).ravel(), op.matrix.T @ y.ravel(), rtol=1e-4,
                                atol=1e-5 * np.abs(op.matrix.data).max())
