@@ -45,6 +45,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Callable
@@ -600,25 +601,28 @@ class SparseTransport(MatrixLinop):
         self._kernel_t = None
         self._gradient = None
         self._weights = (None, None)
+        self._lazy_lock = threading.RLock()  # P^T and the kernels are made once, whichever thread asks first
 
     @property
     def matrix_t(self) -> sp.csr_matrix:
         """``P^T`` in bin-major column order (:func:`bin_major_transpose`), formed on first use:
         by :func:`build_linear_transpose` for a geometry with the linear kernel, else from
-        ``matrix``."""
-        if self._matrix_t is None:
-            if self._transpose_geom is not None:
-                self._matrix_t = build_linear_transpose(self._transpose_geom)
-            else:
-                self._matrix_t = bin_major_transpose(self.matrix, *self.oshape)
-        return self._matrix_t
+        ``matrix``. Threads that ask at once wait for the one that builds it."""
+        with self._lazy_lock:
+            if self._matrix_t is None:
+                if self._transpose_geom is not None:
+                    self._matrix_t = build_linear_transpose(self._transpose_geom)
+                else:
+                    self._matrix_t = bin_major_transpose(self.matrix, *self.oshape)
+            return self._matrix_t
 
     def _forward(self, x):
         return self._kernel.matvec(x)
 
     def _adjoint(self, y):
-        if self._kernel_t is None:
-            self._kernel_t = CsrKernel(self.matrix_t)
+        with self._lazy_lock:
+            if self._kernel_t is None:
+                self._kernel_t = CsrKernel(self.matrix_t)
         n, t = self.oshape
         return self._kernel_t.matvec(np.ascontiguousarray(y.reshape(n, t).T, dtype=np.float32))
 
@@ -644,9 +648,10 @@ class SparseTransport(MatrixLinop):
         ``P``, made on first use."""
         from nlospipe.transport.gradient_kernel import ResidualGradientKernel
 
-        if self._gradient is None:
-            self._gradient = ResidualGradientKernel(self.matrix)
-        return self._gradient
+        with self._lazy_lock:
+            if self._gradient is None:
+                self._gradient = ResidualGradientKernel(self.matrix)
+            return self._gradient
 
     def _flat_weights(self, weights) -> np.ndarray | None:
         """``weights`` broadcast to ``oshape`` and flattened (float32), once for the same array."""

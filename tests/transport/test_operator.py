@@ -620,3 +620,41 @@ def test_the_memory_check_counts_what_the_solve_holds_besides_the_matrix():
         assert op.matrix.nnz > 0
         with pytest.raises(NlosError, match="above --max-memory"):
             build_operator(geom, max_memory_gb=0.99 * factor * matrix_gb, transpose=transpose, one_pass=one_pass)
+
+
+def test_concurrent_adjoints_build_the_transpose_once(monkeypatch):
+    """Two threads that take the first adjoint at once share one P^T (the lazy transpose is made
+    under a lock), and both get the right answer."""
+    import threading
+    import time
+
+    import nlospipe.transport.operator as operator_module
+
+    geom = make_geom("linear", bins=WINDOWS[sorted(WINDOWS)[0]], wall_points=_wall_points(5, 4))
+    op = SparseTransport(geom)
+    builds = []
+    real_build = operator_module.build_linear_transpose
+    started = threading.Barrier(2)
+
+    def slow_build(g):
+        builds.append(threading.get_ident())
+        time.sleep(0.05)  # long enough for the other thread to arrive while P^T is being built
+        return real_build(g)
+
+    monkeypatch.setattr(operator_module, "build_linear_transpose", slow_build)
+    y = np.random.default_rng(6).standard_normal(op.oshape).astype(np.float32)
+    results = [None, None]
+
+    def adjoint(k):
+        started.wait()
+        results[k] = op.adjoint(y)
+
+    threads = [threading.Thread(target=adjoint, args=(k,)) for k in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert len(builds) == 1
+    want = op.matrix.T @ y.ravel()
+    for got in results:
+        np.testing.assert_allclose(got.ravel(), want, rtol=1e-4, atol=1e-5 * np.abs(op.matrix.data).max())
