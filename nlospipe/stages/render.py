@@ -5,7 +5,8 @@ Files written into the output folder:
 =======================  =================================================================
 ``depth_peak.tif``       float32, metres from the wall; NaN where no depth is confident
 ``depth_expected.tif``   float32, metres; the column read as an occupancy probability
-``albedo.tif``           float32, unitless (albedo x covered fraction); 0 where not confident
+``albedo.tif``           float32, albedo x covered fraction (unitless on a calibrated rig, the
+                         input's arbitrary units for imported data); 0 where not confident
 ``confidence.tif``       float32, the column's peak value
 ``depth_peak.png``       figure with a colour bar in metres; unconfident columns grey
 ``depth_expected.png``   same for the expected depth
@@ -19,18 +20,24 @@ The last two are :mod:`nlospipe.stages.volume_export`'s.
 
 Images are (y, x) with y up (row 0 at the top is the largest y), x to the right, as seen
 from the wall looking into the hidden volume.
+
+All files are written into a hidden folder beside the output first and moved into it once every
+one is complete, so an interrupted ``render`` leaves the output folder as it was. The output may
+not be an nlospipe store (figures written into one would damage it).
 """
 
 from __future__ import annotations
 
+import shutil
+import uuid
 from pathlib import Path
 
 import numpy as np
 
-from nlospipe.errors import OutputExistsError
+from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.grid import VoxelGrid
 from nlospipe.stages.surface import SurfaceMaps, surface_maps, volume_detection
-from nlospipe.stores.store import open_store
+from nlospipe.stores.store import holds_store_record, open_store
 
 FILES = ("depth_peak.tif", "depth_expected.tif", "albedo.tif", "confidence.tif", "depth_peak.png",
          "depth_expected.png", "albedo.png", "surface.ply", "volume.ome.zarr", "volume.tif")
@@ -82,15 +89,38 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     """Write the figures of a volume store into ``output_dir`` (see the module docstring); detection
     with the absolute ``threshold`` or the ``relative`` one when given, else the volume's default
     (:func:`nlospipe.stages.surface.volume_detection`). Returns the files and the maps."""
-    import tifffile
-
     store = open_store(volume_path, "volume")
     grid = VoxelGrid.from_dict(store.metadata["grid"])
     out = Path(output_dir)
+    if holds_store_record(out):
+        raise StoreError(f"{str(out)!r} is an nlospipe store; render writes its figures into a folder of their own, "
+                         f"so choose another -o")
+    if out.exists() and not out.is_dir():
+        raise StoreError(f"{str(out)!r} is a file; render writes its figures into a folder, so choose another -o")
     existing = [name for name in FILES if (out / name).exists()]
     if existing and not overwrite:
         raise OutputExistsError(f"{str(out)!r} already holds {', '.join(existing)}; pass --overwrite to replace them")
-    out.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = out.parent / f".{out.name}.render-{uuid.uuid4().hex[:12]}"
+    staging.mkdir()
+    try:
+        maps = _write_figures(store, volume_path, grid, staging, threshold, relative)
+        out.mkdir(exist_ok=True)
+        for name in FILES:  # every file is complete: move them in (a folder replaces its namesake)
+            target = out / name
+            if target.is_dir():
+                shutil.rmtree(target)
+            (staging / name).replace(target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return [out / name for name in FILES], maps
+
+
+def _write_figures(store, volume_path, grid: VoxelGrid, out: Path, threshold: float | None,
+                   relative: float | None) -> SurfaceMaps:
+    """Every file of :data:`FILES` into the (empty) folder ``out``; returns the maps."""
+    import tifffile
+
     maps = surface_maps(store.array("volume"), grid, *volume_detection(store, threshold, relative))
     z = grid.axes[2]
     depth_limits = (float(z[0]), float(z[-1]))
@@ -99,9 +129,7 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     meta = {"threshold": maps.threshold, "volume": str(volume_path), "volume_id": store.id}
     for name, data in (("depth_peak.tif", peak), ("depth_expected.tif", maps.expected_depth_m),
                        ("albedo.tif", albedo), ("confidence.tif", maps.confidence)):
-        tmp = out / f".{name}.tmp"
-        tifffile.imwrite(tmp, _image(data), metadata=meta)
-        tmp.replace(out / name)
+        tifffile.imwrite(out / name, _image(data), metadata=meta)
     confident = _image(maps.detected)
     anything = np.ones_like(confident)
     _figure(out / "depth_peak.png", _image(maps.peak_depth_m), confident, grid, "depth from wall (m)",
@@ -109,7 +137,9 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     _figure(out / "depth_expected.png", _image(maps.expected_depth_m), anything & np.isfinite(_image(maps.expected_depth_m)),
             grid, "depth from wall (m)", "expected depth", depth_limits)
     top = float(np.percentile(maps.albedo[maps.detected], 99)) if maps.detected.any() else 1.0
-    _figure(out / "albedo.png", _image(maps.albedo), confident, grid, "albedo x coverage (unitless)",
+    calibrated = bool(store.metadata.get("calibrated_units", True))
+    _figure(out / "albedo.png", _image(maps.albedo), confident, grid,
+            "albedo x coverage (unitless)" if calibrated else "albedo x coverage (the input's arbitrary units)",
             "albedo at the strongest peak", (0.0, max(top, 1e-6)))
     write_ply(out / "surface.ply", maps, grid)
     from nlospipe.stages.volume_export import IMAGEJ_NAME, OME_ZARR_NAME, write_imagej_tiff, write_ome_zarr
@@ -117,4 +147,4 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     volume = store.array("volume")
     write_ome_zarr(volume, grid, out / OME_ZARR_NAME)
     write_imagej_tiff(volume, grid, out / IMAGEJ_NAME, info=f"volume store {volume_path} (id {store.id})")
-    return [out / name for name in FILES], maps
+    return maps

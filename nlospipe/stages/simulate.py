@@ -104,7 +104,7 @@ def write_capture_from_transient(sensor_rig: Rig, transient_path: str | Path, fr
 
     if frames < 1:
         raise SettingsError("--frames must be at least 1")
-    output = check_output_path(output, overwrite)
+    output = check_output_path(output, overwrite, [transient_path])
     source = open_store(transient_path, "transient")
     if not source.rig:
         raise NlosError(f"transient store {str(source.path)!r} records no rig, so its geometry is unknown")

@@ -111,14 +111,41 @@ def folder_writable(folder: str | Path) -> bool:
     return True
 
 
-def check_output_path(path: str | Path, overwrite: bool) -> Path:
-    """Fail early, before any work, if ``path`` exists and ``overwrite`` is false, or if its folder
-    cannot be written."""
+def holds_store_record(path: str | Path) -> bool:
+    """Whether the folder ``path`` is an nlospipe store: its ``zarr.json`` carries our record
+    (complete or not, so that an interrupted store can be replaced)."""
+    try:
+        record = json.loads((Path(path) / "zarr.json").read_text())["attributes"][RECORD_KEY]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    return isinstance(record, dict)
+
+
+def _same_path(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+def check_output_path(path: str | Path, overwrite: bool, inputs=()) -> Path:
+    """Fail early, before any work: when ``path`` is one of the ``inputs`` (stores or paths; writing
+    it would destroy the input), when it exists and ``overwrite`` is false, when ``overwrite``
+    would replace something other than a store (a file, or a folder that is neither empty nor an
+    nlospipe store: its contents would be deleted), or when its folder cannot be written."""
     path = Path(path)
+    for source in inputs:
+        source_path = Path(getattr(source, "path", source))
+        if _same_path(source_path, path):
+            raise StoreError(f"output {str(path)!r} is this command's input {str(source_path)!r}; writing it would "
+                             f"destroy the input. Choose another -o")
     if path.exists() and not overwrite:
         raise OutputExistsError(f"output {str(path)!r} already exists; pass --overwrite to replace it")
     if path.exists() and not path.is_dir():
         raise StoreError(f"output {str(path)!r} exists and is not a store folder; refusing to replace it")
+    if path.exists() and any(path.iterdir()) and not holds_store_record(path):
+        raise StoreError(f"output {str(path)!r} is a folder that is not an nlospipe store; --overwrite would delete "
+                         f"what it holds, so it is refused. Remove the folder yourself or choose another -o")
     if not folder_writable(path.parent):
         raise StoreError(f"cannot write the output {str(path)!r}: its folder {str(path.parent)!r} cannot be written "
                          f"(read-only, or a file is in the way); choose another -o")
@@ -247,7 +274,7 @@ def create_store(path: str | Path, kind: str, *, rig: dict | None, settings: dic
     """
     if kind not in KINDS:
         raise ValueError(f"unknown store kind {kind!r}; known: {sorted(KINDS)}")
-    path = check_output_path(path, overwrite)
+    path = check_output_path(path, overwrite, inputs)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
     tmp = path.with_name(f"{path.name}.tmp-{uuid.uuid4().hex[:12]}")

@@ -173,6 +173,52 @@ def test_existing_outputs_are_kept(stores):
     assert code == 1 and "--overwrite" in out
 
 
+def test_outputs_that_would_destroy_data_are_refused(stores, tmp_path):
+    """A command never writes onto its own input, --overwrite never empties an ordinary folder, and
+    render never writes its figures into a store; in each case the data stay as they were."""
+    folder, paths = stores
+    before = open_store(paths["transient"]).id
+    for extra in ([], ["--overwrite"]):
+        code, out = run("reconstruct", paths["transient"], "-o", paths["transient"], *extra)
+        assert code == 1 and "is this command's input" in out
+    assert open_store(paths["transient"], verify=True).id == before
+    mine = tmp_path / "mydata"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("precious")
+    code, out = run("reconstruct", paths["transient"], "-o", mine, "--overwrite", "--max-iter", "3")
+    assert code == 1 and "not an nlospipe store" in out
+    assert (mine / "notes.txt").read_text() == "precious"
+    volume = tmp_path / "volume.zarr"
+    assert run("reconstruct", paths["transient"], "-o", volume, "--max-iter", "3", "--irl1-rounds", "1")[0] == 0
+    code, out = run("render", volume, "-o", paths["transient"], "--overwrite")
+    assert code == 1 and "is an nlospipe store" in out
+    assert open_store(paths["transient"], verify=True).id == before
+
+
+def test_an_interrupted_render_leaves_the_output_folder_as_it_was(stores, tmp_path, monkeypatch):
+    """render writes into a hidden folder and moves the files in at the end: stopped half-way, it
+    leaves nothing behind, and a plain rerun then works."""
+    import nlospipe.stages.render as render_module
+
+    folder, paths = stores
+    volume = tmp_path / "volume.zarr"
+    assert run("reconstruct", paths["transient"], "-o", volume, "--max-iter", "3", "--irl1-rounds", "1")[0] == 0
+    real_ply = render_module.write_ply
+
+    def interrupted(*args, **kwargs):
+        real_ply(*args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(render_module, "write_ply", interrupted)
+    figures = tmp_path / "figures"
+    code, _ = run("render", volume, "-o", figures)
+    assert code != 0
+    assert not figures.exists() and [p.name for p in tmp_path.iterdir()] == ["volume.zarr"]
+    monkeypatch.setattr(render_module, "write_ply", real_ply)
+    assert run("render", volume, "-o", figures)[0] == 0
+    assert sorted(p.name for p in figures.iterdir()) == sorted(render_module.FILES)
+
+
 def test_bad_options_are_named(stores):
     folder, paths = stores
     for args, words in ((("--kernel", "cubic"), "--kernel"), (("--operator", "dense"), "--operator"),

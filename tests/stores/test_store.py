@@ -283,6 +283,45 @@ def test_output_path_that_is_a_file_is_refused_even_with_overwrite(tmp_path):
     assert path.read_text() == "precious"
 
 
+def test_overwrite_refuses_a_folder_that_is_not_a_store(tmp_path):
+    """--overwrite replaces a store, never an ordinary folder: its files stay where they are."""
+    folder = tmp_path / "mydata"
+    (folder / "sub").mkdir(parents=True)
+    (folder / "notes.txt").write_text("precious")
+    (folder / "sub" / "more.txt").write_text("precious too")
+    with pytest.raises(StoreError, match="not an nlospipe store; --overwrite would delete"):
+        with create_store(folder, "volume", rig=None, settings={}, overwrite=True):
+            pass
+    assert (folder / "notes.txt").read_text() == "precious"
+    assert (folder / "sub" / "more.txt").read_text() == "precious too"
+    other_zarr = tmp_path / "foreign.zarr"  # a zarr group that nlospipe did not write
+    zarr.open_group(str(other_zarr), mode="w").attrs["owner"] = "someone else"
+    with pytest.raises(StoreError, match="not an nlospipe store"):
+        check_output_path(other_zarr, overwrite=True)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert check_output_path(empty, overwrite=True) == empty
+    store = tmp_path / "out.zarr"
+    write(store, "calibration")
+    assert check_output_path(store, overwrite=True) == store  # a store of ours is replaced as before
+
+
+def test_the_input_cannot_be_the_output(tmp_path):
+    """Writing onto a command's own input would destroy it: refused before anything is done, with
+    or without --overwrite, whether the input is given as a store or a path."""
+    path = tmp_path / "in.zarr"
+    write(path, "calibration")
+    old = open_store(path).record
+    for overwrite in (False, True):
+        with pytest.raises(StoreError, match="is this command's input"):
+            check_output_path(path, overwrite, [tmp_path / "other.zarr", path])
+        with pytest.raises(StoreError, match="is this command's input"):
+            with create_store(tmp_path / "." / "in.zarr", "volume", rig=None, settings={}, inputs=[open_store(path)],
+                              overwrite=overwrite):
+                pass
+    assert open_store(path, verify=True).record == old
+
+
 def test_missing_required_array_at_exit_raises_and_leaves_nothing(tmp_path):
     path = tmp_path / "out.zarr"
     arrays = example_arrays("capture")
