@@ -29,9 +29,12 @@ each CG harder). Residuals: primal ``r = ||K v - j||``, dual ``s = rho ||K^T (j 
 the solver stops when ``r <= eps_abs sqrt(m) + eps_rel max(||K v||, ||j||)`` and
 ``s <= eps_abs sqrt(n) + eps_rel ||rho K^T u||`` or after ``max_iter`` iterations.
 
-Scale: ``A`` is divided by its norm and ``lambda``, ``theta`` are given relative to
-``||A^T b||_inf`` (the smallest L1 weight at which v = 0 is optimal), so one set of
-parameters fits data of any units. IRL1 (Eq. 17): ``W = 1 / (|v| / max|v| + eps)``.
+Scale: ``A`` is divided by its norm and ``b`` by ``s = ||A^T b||_inf`` (the smallest L1 weight
+at which v = 0 is optimal), with ``lambda``, ``theta`` given relative to ``s``. Every iterate is
+then of order one whatever the data's units, so one set of parameters, and the absolute part
+``eps_abs`` of the stopping test, fit data of any units: data scaled by ``c`` give the same
+iterations and ``c`` times the volume (to rounding). The recorded objective and residuals are
+those of the scaled problem. IRL1 (Eq. 17): ``W = 1 / (|v| / max|v| + eps)``.
 """
 
 from __future__ import annotations
@@ -291,8 +294,11 @@ def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSe
             base[~support] = 1.0
     weights = base.copy()
     v = None
+    # the data divided by their scale: every term is then of order one, so the absolute part of the
+    # stopping tolerances (eps_abs) means the same whatever the data's units; v is scaled back below
+    unit_data = (data / scale).astype(np.float32)
     for round_index in range(settings.irl1_rounds):
-        solver = HeightFieldADMM(op, data, weights, settings.tv_weight * scale, settings.l1_weight * scale,
+        solver = HeightFieldADMM(op, unit_data, weights, settings.tv_weight, settings.l1_weight,
                                  settings, k_norm_squared, v0=v, support=support)
         while not solver.done():
             start = time.perf_counter()
@@ -307,7 +313,7 @@ def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSe
         peak = float(np.abs(v).max())
         if peak > 0:
             weights = (base / (np.abs(v) / peak + settings.irl1_eps)).astype(np.float32)
-    result.volume = (v / a_norm).astype(np.float32)
+    result.volume = (v * (scale / a_norm)).astype(np.float32)
     return result
 
 

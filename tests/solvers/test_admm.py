@@ -159,3 +159,24 @@ def test_preconditioned_solve_recovers_the_planted_height_field_in_volume_units(
     plain = solve_irl1(op, data, ADMMSettings(max_iter=5, precondition=False)).volume
     same = solve_irl1(op, data, ADMMSettings(max_iter=5, precondition=True)).volume
     np.testing.assert_array_equal(plain, same)
+
+
+@pytest.mark.parametrize("precondition", [False, True])
+def test_data_in_any_units_give_the_same_iterations_and_a_scaled_volume(precondition):
+    """The data divided by their scale inside the solver: data scaled by 1e-6 or 1e6 take exactly
+    the iterations of the unscaled ones (the absolute stopping tolerance no longer decides) and
+    give the volume times that factor. Before, data in small units stopped after a few
+    iterations per round (a review measured 3 against 63)."""
+    rng = np.random.default_rng(7)
+    op = _transport()
+    v_true, _, _ = _planted(op.ishape, rng)
+    data = op.forward(v_true)
+    column_norms = np.sqrt(np.bincount(op.matrix.indices, op.matrix.data.astype(float) ** 2, op.matrix.shape[1]))
+    settings = ADMMSettings(max_iter=80, irl1_rounds=2, precondition=precondition)
+    base = solve_irl1(op, data, settings, column_norms=column_norms)
+    assert 3 < len(base.history)
+    for factor in (1e-6, 1e6):
+        scaled = solve_irl1(op, (data * factor).astype(np.float32), settings, column_norms=column_norms)
+        assert len(scaled.history) == len(base.history)
+        np.testing.assert_allclose(scaled.volume / factor, base.volume, rtol=1e-3,
+                                   atol=1e-4 * float(np.abs(base.volume).max()))
