@@ -40,13 +40,41 @@ RELATIVE_LEVEL = 1e-3
 NOISE_SIGMAS = 4.0
 """Signal level in noise standard deviations (estimated where no path can arrive)."""
 
+OUTLIER_FACTOR = 10.0
+"""A sample above this many times the :data:`OUTLIER_RANK`-th brightest patch's peak is an outlier
+(a hot pixel, a glitch): it does not set the signal level."""
+
+OUTLIER_RANK = 5
+"""The rank of the patch peak that outliers are measured against (the brightest few patches may
+each hold one)."""
+
+
+def robust_peak(data: np.ndarray) -> tuple[float, int, float]:
+    """``(top, outliers, above)``: the largest sample of ``data`` (B, T) that is not an outlier, the
+    count of outliers, and the value above which a sample is one: :data:`OUTLIER_FACTOR` times the
+    :data:`OUTLIER_RANK`-th largest of the patches' peaks (``inf`` when that is not positive). On
+    the validation renders the brightest patch is at most 1.31 times the fifth, so clean data keep
+    their maximum."""
+    data = np.asarray(data)
+    if not data.size:
+        return 0.0, 0, math.inf
+    peaks = np.sort(data.reshape(len(data), -1).max(axis=1))[::-1]
+    reference = float(peaks[min(OUTLIER_RANK, peaks.size) - 1])
+    if reference <= 0:
+        return float(peaks[0]), 0, math.inf
+    above = OUTLIER_FACTOR * reference
+    outlier = data > above
+    count = int(outlier.sum())
+    return (float(np.max(np.where(outlier, -np.inf, data))) if count else float(peaks[0])), count, above
+
 
 def signal_level(data: np.ndarray, quiet_bins: np.ndarray | None = None) -> float:
-    """The level above which a sample holds signal: the larger of ``RELATIVE_LEVEL * max(data)`` and
+    """The level above which a sample holds signal: the larger of ``RELATIVE_LEVEL`` times the data's
+    peak (:func:`robust_peak`, so one hot sample cannot raise it above the object's light) and
     ``NOISE_SIGMAS`` noise standard deviations, the noise estimated (1.4826 times the median
     absolute deviation) over ``quiet_bins`` (bins no path reaches; None or empty: no estimate)."""
     data = np.asarray(data)
-    top = float(np.max(data)) if data.size else 0.0
+    top, _, _ = robust_peak(data)
     level = RELATIVE_LEVEL * max(top, 0.0)
     if quiet_bins is not None and quiet_bins.any():
         quiet = data[:, quiet_bins]

@@ -414,6 +414,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     if correlation is not None:
         correlation = correlation[:, reach.bins]
     voxels = reach.active if active is None else (active if reach.active is None else active & reach.active)
+    outlier_above = math.inf
     if carve:
         if correlation is not None:
             raise SettingsError("--data-support applies to transient input only (a capture's data are not "
@@ -422,6 +423,12 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         # patches that hold data (an all-masked patch is zero, which is no evidence)
         seen = counts > 0
         level = data_support.signal_level(data[seen], reach.quiet_bins(full_time_ns, margin))
+        _, outliers, outlier_above = data_support.robust_peak(data[seen])
+        if outliers:
+            info["outlier_samples"] = outliers
+            progress.note(f"{outliers} sample(s) of the transient exceed {data_support.OUTLIER_FACTOR:g} times the "
+                          f"peak of its {data_support.OUTLIER_RANK}th brightest wall patch (hot pixels?); they are "
+                          f"left out of the signal level and of the fit: check the input")
         with progress.task("data support", total=1) as advance:
             allowed = data_support.data_support_fine(
                 data[seen][:, reach.bins], time_ns, patches.points[seen], patches.normals[seen], grid, substeps,
@@ -449,8 +456,9 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
                                          transpose=not one_pass or choose_solver(settings.solver, substeps) == "admm",
                                          one_pass=one_pass)
     info["operator"] = op_info
-    # an empty patch (all pixels masked) gets zero weight: zero its data and its rows
+    # an empty patch (all pixels masked) gets zero weight: zero its data and its rows; so do outliers
     weights = (counts > 0).astype(np.float32)
+    outlier_samples = None
     data_op: Linop = p_op
     row_weights = None
     if correlation is None:
@@ -461,6 +469,9 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             data_op = Compose([CorrelationLinop(time_model.after_p, patches.count), p_op])
         data = data[:, reach.bins] if time_model.on_data is None else data @ time_model.on_data.T
         info["time_model_rank"] = int(data.shape[1])
+        if math.isfinite(outlier_above) and time_model.on_data is None:
+            outlier_samples = data > outlier_above  # left out of the fit below (zero weight)
+            data = np.where(outlier_samples, 0.0, data)
         noise = noise_weights.resolve_noise_model(settings.noise_model, time_model.name, True, substeps)
         if noise == "poisson":
             if time_model.on_data is not None:
@@ -483,11 +494,13 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             info["whitened_rank"] = int(correlation.shape[0])
         data_op = Compose([CorrelationLinop(correlation, patches.count), p_op])
     data_weights = row_weights
-    if not weights.all():
-        empty = weights[:, None] * np.ones(data_op.oshape, np.float32)
-        data_op = Compose([Multiply(data_op.oshape, empty), data_op])
-        data = data * weights[:, None]
-        data_weights = empty if row_weights is None else empty * row_weights
+    keep = weights[:, None] * np.ones(data_op.oshape, np.float32)
+    if outlier_samples is not None:
+        keep[outlier_samples] = 0.0
+    if not keep.all():
+        data_op = Compose([Multiply(data_op.oshape, keep), data_op])
+        data = data * keep
+        data_weights = keep if row_weights is None else keep * row_weights
     # the solvers' column normalisation and L1 weights follow the noise weights of the data term
     # (not the zeros of empty patches, as before them; with a time blur between W and P, the norms
     # of W P stand in for those of W B P)

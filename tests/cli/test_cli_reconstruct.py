@@ -219,6 +219,54 @@ def test_an_interrupted_render_leaves_the_output_folder_as_it_was(stores, tmp_pa
     assert sorted(p.name for p in figures.iterdir()) == sorted(render_module.FILES)
 
 
+def test_a_hot_sample_is_left_out_of_the_fit(stores, tmp_path):
+    """One transient sample a million times the object's light (a hot pixel) is named in a note and
+    left out of the signal level and the fit: the data support and the depth map are those of the
+    clean transient. Before, the support followed it and the volume came out empty."""
+    from dataclasses import replace
+
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem, solve_problem
+    from nlospipe.stages.surface import surface_maps
+    from nlospipe.stores.store import create_store
+
+    folder, paths = stores
+    source = open_store(paths["transient"])
+    transient = source.array("transient").copy()
+    # the brightest pixel, at the bin inside the lit window where it holds least light
+    hot_pixel = int(np.argmax(transient.sum(axis=1)))
+    lit = np.flatnonzero(transient.max(axis=0) > 0)
+    hot_bin = int(lit[0] + np.argmin(transient[hot_pixel, lit[0]:lit[-1] + 1]))
+    transient[hot_pixel, hot_bin] = 1e6 * transient.max()
+    hot = tmp_path / "hot.zarr"
+    with create_store(hot, "transient", rig=source.rig, settings=source.settings, metadata=source.metadata) as out:
+        for name in source.array_names():
+            out.put(name, transient if name == "transient" else source.array(name))
+    settings = replace(ReconstructSettings(), data_support="on", max_memory_gb=2.0)
+
+    class Notes:
+        def __init__(self):
+            self.lines = []
+
+        def note(self, line):
+            self.lines.append(line)
+
+        def task(self, *args, **kwargs):
+            from nlospipe.progress import QUIET
+            return QUIET.task(*args, **kwargs)
+
+    notes = Notes()
+    clean_problem = load_problem(paths["transient"], None, settings)
+    hot_problem = load_problem(hot, None, settings, progress=notes)
+    assert hot_problem.info["outlier_samples"] >= 1 and "outlier_samples" not in clean_problem.info
+    assert any("hot pixels" in line for line in notes.lines)
+    assert hot_problem.info["data_support_voxels"] == clean_problem.info["data_support_voxels"] > 0
+    maps = [surface_maps(solve_problem(p, settings)[1].volume, p.grid, 0.1) for p in (clean_problem, hot_problem)]
+    assert maps[0].detected.any()
+    np.testing.assert_array_equal(maps[0].detected, maps[1].detected)
+    np.testing.assert_allclose(maps[1].peak_depth_m[maps[1].detected], maps[0].peak_depth_m[maps[0].detected],
+                               atol=0.01)
+
+
 def test_bad_options_are_named(stores):
     folder, paths = stores
     for args, words in ((("--kernel", "cubic"), "--kernel"), (("--operator", "dense"), "--operator"),

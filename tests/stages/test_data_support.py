@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.stages.data_support import data_support, data_support_fine, signal_level, tolerance_bins
+from nlospipe.stages.data_support import (OUTLIER_FACTOR, data_support, data_support_fine, robust_peak, signal_level,
+                                          tolerance_bins)
 from nlospipe.transport.operator import TimeBins, TransportGeometry, build_sparse
 
 LASER, SPOT, CAMERA, NORMAL = (np.array(v, float) for v in ([1.1, 0, 2.0], [-0.7, 0, 0], [1.0, 0, 2.0], [0, 0, 1.0]))
@@ -87,3 +88,27 @@ def test_signal_level_follows_the_noise_in_quiet_bins():
     level = signal_level(data, quiet)
     assert 3.0 < level < 5.0  # 4 standard deviations of unit noise
     assert signal_level(data) == pytest.approx(1e-3 * data.max())
+
+
+def test_one_hot_sample_neither_sets_the_level_nor_empties_the_support():
+    """A single sample a million times the object's light (a hot pixel) is an outlier: the level
+    and the support are those of the clean data. Before, the level followed it and no voxel was
+    kept."""
+    grid = _grid(5)
+    points, normals = _wall()
+    volume = np.zeros(grid.shape)
+    volume[12, 1, 1] = volume[27, 2, 3] = 1.0
+    data, time_ns = _transient(grid, volume, points, normals)
+    clean_top, clean_outliers, _ = robust_peak(data)
+    assert clean_top == data.max() and clean_outliers == 0
+    hot = data.copy()
+    hot[7, 650] = 1e6 * data.max()  # where no path of the grid arrives
+    top, outliers, above = robust_peak(hot)
+    assert outliers == 1 and top == data.max() and above < hot[7, 650]
+    assert signal_level(hot) == signal_level(data)
+    kept = _support(grid, hot, time_ns, points, normals, 5)
+    assert np.array_equal(kept, _support(grid, data, time_ns, points, normals, 5))
+    # a bright patch among others is not an outlier: the brightest patch may be a few times the fifth
+    bright = data.copy()
+    bright[3] *= 0.5 * OUTLIER_FACTOR
+    assert robust_peak(bright)[1] == 0
