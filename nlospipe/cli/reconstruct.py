@@ -34,7 +34,7 @@ def reconstruct(
                                   "the input, else ~/.cache/nlospipe/operators when the input's folder is read-only; "
                                   "see 'nlospipe cache')"),
     crop_time: bool = typer.Option(False, "--crop-time/--full-window", metavar="", help="drop time bins no path reaches (exact; measured: no faster, see docs/benchmarks.md)"),
-    prune: float = typer.Option(1e-3, "--prune", help="drop voxels whose strongest g is below this fraction of the maximum"),
+    prune: float = typer.Option(1e-3, "--prune", help="drop voxels whose strongest geometry weight g is below this fraction of the strongest in their depth layer (0: keep all)"),
     coarse_to_fine: int = typer.Option(0, "--coarse-to-fine", help="N > 1: first solve with voxels N times the edge, "
                                        "then model only the fine voxels within 1.5 coarse voxels in depth of the "
                                        "coarse surface in the columns it detects; 1: off (whole grid); 0: auto, 2 "

@@ -212,7 +212,9 @@ def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray
             progress=None) -> Support:
     """Time bins and voxels that can contribute (paper Eqs. 6 and 9 over every pair, in chunks).
 
-    Pruning by ``g`` removes voxels behind the wall or seen only at grazing angles; cropping
+    Pruning by ``g`` removes voxels behind the wall or seen only at grazing angles: a voxel is kept
+    when its strongest weight over the patches reaches ``prune`` times the strongest of its depth
+    layer (a box that reaches the wall would otherwise be pruned to its first layers); cropping
     removes bins before the earliest and after the latest arrival, plus ``margin_ns`` and one
     bin each side (the time kernel's reach). Cropping leaves the model exact: a cropped bin
     receives nothing from any voxel. ``progress(done, total)`` is called after each chunk of patches.
@@ -246,7 +248,10 @@ def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray
     active = None
     pruned = 0
     if prune > 0 and g_max.max() > 0:
-        keep = g_max >= prune * g_max.max()
+        # relative to the strongest voxel of the same depth layer: g falls as 1/r^4, so beside the
+        # wall one layer would outshine the whole box and a global reference would prune it all
+        layer_max = g_max.reshape(grid.shape).max(axis=(1, 2), keepdims=True)
+        keep = (g_max.reshape(grid.shape) >= prune * layer_max).ravel() & (g_max > 0)
         pruned = int((~keep).sum())
         active = keep.reshape(grid.shape) if pruned else None
     return Support(bins, active, pruned, t_min / C_LIGHT_M_PER_NS, t_max / C_LIGHT_M_PER_NS)

@@ -41,7 +41,7 @@ class ReconstructSettings:
     ``max_memory_gb`` for the sparse matrix; ``whiten`` the relative regularisation ``r`` of the
     whitened joint data term (0: plain ``||C P v - h||``), see :func:`whitening`; ``crop_time``
     drops the time bins no path reaches and ``prune`` the voxels whose strongest geometry weight
-    is below that fraction of the grid's strongest (:func:`nlospipe.stages.model.support`);
+    is below that fraction of the strongest in their depth layer (:func:`nlospipe.stages.model.support`);
     ``time_model`` (transient input only) says how the time resolution of a pre-factored transient
     is modelled after P (:func:`transient_time_model`): ``auto``, ``weighted`` (``response`` in
     the metric of the transient's noise covariance), ``response`` (the i-step's measured time

@@ -47,6 +47,29 @@ def test_pruning_drops_only_weak_voxels():
     assert norms[~strict.active].max() < norms[strict.active].max()
 
 
+def test_a_box_that_reaches_the_wall_keeps_its_far_voxels():
+    """Pruning compares each voxel with the strongest of its own depth layer. A box that starts at
+    the wall has a first layer seen a million times more strongly than the box's far end (g falls
+    as 1/r^4); against that one voxel the default prune (1e-3) dropped every voxel where objects
+    are, and the volume came out empty. Now every layer keeps the voxels it keeps in a box that
+    starts further out."""
+    from nlospipe.grid import VoxelGrid
+
+    rig, grid, patches, time_ns = _setup()
+    nz = grid.shape[0]
+    far = VoxelGrid(grid.origin, grid.voxel_size, grid.shape)
+    dz = grid.voxel_size[2]
+    near_layers = int(round((grid.origin[2] - 0.5 * dz) / dz))
+    reaching = VoxelGrid((grid.origin[0], grid.origin[1], 0.5 * dz), grid.voxel_size,
+                         (nz + near_layers, grid.shape[1], grid.shape[2]))  # the same layers, plus those down to the wall
+    alone = model.support(rig, patches, far, time_ns, crop_time=False, prune=1e-3)
+    with_wall = model.support(rig, patches, reaching, time_ns, crop_time=False, prune=1e-3)
+    kept_alone = np.ones(far.shape, bool) if alone.active is None else alone.active
+    kept = np.ones(reaching.shape, bool) if with_wall.active is None else with_wall.active
+    np.testing.assert_array_equal(kept[near_layers:], kept_alone)
+    assert kept_alone.mean() > 0.5
+
+
 def test_column_norms_of_a_sparse_operator_are_exact():
     """The numba column sums (model.column_norms) against scipy's, on a random CSR matrix."""
     import numpy as np
