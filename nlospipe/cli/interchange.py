@@ -54,7 +54,7 @@ def import_tal(
 
     summary = run(file, output, parse_volume(volume), voxel_size, truth, time_step_ns, overwrite)
     layout = (f"{summary.grid_shape[0]} x {summary.grid_shape[1]} grid" if summary.grid_shape
-              else "a list (T_Si; reconstruct with --pixel-bin 1)")
+              else "a list (T_Si; reconstruct leaves its points unbinned)")
     nz, ny, nx = summary.volume_shape_zyx
     console.print(f"wrote transient store {summary.path} (scene {summary.scene})")
     console.print(f"  {summary.points} wall points ({layout}), {summary.bins} bins of {summary.time_step_ns:.4f} ns, "

@@ -110,12 +110,15 @@ def same_columns(a: VoxelGrid, b: VoxelGrid) -> bool:
 
 def truth_for(truth_store, grid: VoxelGrid) -> dict[str, np.ndarray]:
     """Ground truth on ``grid``'s columns: the stored maps if their grid has the same columns, else
-    re-derived from the scene."""
+    re-derived: for an imported store from the truth file its import read (``settings.truth``; an
+    error when that file is gone), for a simulated one from its scene."""
     depth = truth_store.array("truth/depth_m")
     stored = truth_store.metadata.get("grid")
     if depth.shape == grid.shape[1:] and stored is not None and same_columns(VoxelGrid.from_dict(stored), grid):
         return {name: truth_store.array(f"truth/{name}") for name in ("depth_m", "albedo", "coverage")}
     settings = truth_store.settings
+    if "truth" in settings:  # imported: its scene name is the file's, not one of our catalogue
+        return _imported_truth(truth_store, grid)
     if "scene" not in settings:
         raise NlosError(f"{str(truth_store.path)!r}: its truth grid differs from the volume's and it names no scene")
     from nlospipe.scenes.catalog import build_scene
@@ -124,6 +127,20 @@ def truth_for(truth_store, grid: VoxelGrid) -> dict[str, np.ndarray]:
     volume = truth_store.rig["volume"]
     surfaces = build_scene(settings["scene"], volume["min_corner"], volume["max_corner"], settings.get("seed", 0))
     return ground_truth(surfaces, grid, settings.get("seed", 0))
+
+
+def _imported_truth(truth_store, grid: VoxelGrid) -> dict[str, np.ndarray]:
+    """The truth of an imported store on another grid, from the ``.npz`` its import read."""
+    from nlospipe.rig.config import rig_from_dict
+    from nlospipe.stages.interchange import load_truth_file
+
+    source = truth_store.settings.get("truth")
+    if not source or not Path(source).is_file():
+        raise NlosError(f"{str(truth_store.path)!r} holds its truth on the grid it was imported with, and the "
+                        f"volume's columns differ; the truth file it was imported from ({source!r}) is not there "
+                        f"to re-derive it. Reconstruct at the import's voxel size, or import again with "
+                        f"--voxel-size and --truth")
+    return load_truth_file(source, rig_from_dict(truth_store.rig), grid)
 
 
 def agreement(volume: np.ndarray, reference: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray | None = None,
@@ -176,7 +193,8 @@ def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float |
     volume_store = open_store(volume_path, "volume")
     truth_store = open_store(truth_path, ("capture", "transient"))
     if not truth_store.has("truth/depth_m"):
-        raise NlosError(f"{str(truth_path)!r} holds no ground truth (only simulated stores do)")
+        raise NlosError(f"{str(truth_path)!r} holds no ground truth (simulated stores hold it; an imported one "
+                        f"does when `import tal` was given --truth)")
     check_same_scene_geometry(volume_store, truth_store)
     grid = VoxelGrid.from_dict(volume_store.metadata["grid"])
     truth = truth_for(truth_store, grid)

@@ -372,17 +372,30 @@ def _check_volume(volume, voxel_size_m: float) -> tuple[float, ...]:
     return volume
 
 
-def _load_truth(path: Path, rig: Rig, grid: VoxelGrid) -> dict[str, np.ndarray]:
+TRUTH_FILE_ARRAYS = ("x_m", "y_m", "depth_m", "albedo")
+"""The arrays a ``--truth`` file (numpy ``.npz``) must hold."""
+
+
+def load_truth_file(path: str | Path, rig: Rig, grid: VoxelGrid) -> dict[str, np.ndarray]:
+    """A ``--truth`` ``.npz`` (:data:`TRUTH_FILE_ARRAYS`) on ``grid``'s columns (:func:`truth_on_grid`),
+    checked against the rig's wall (depths are distances from z = 0) and the grid's extent."""
+    path = Path(path)
     label = f"truth file {str(path)!r}"
     if not path.is_file():
         raise NlosError(f"{label} does not exist")
     try:
-        with np.load(path) as data:
-            x_m, y_m, depth, albedo = (np.asarray(data[k], np.float64) for k in ("x_m", "y_m", "depth_m", "albedo"))
-    except KeyError as exc:
-        raise NlosError(f"{label} lacks the array {exc.args[0]!r} (it needs x_m, y_m, depth_m and albedo)") from None
-    except (OSError, ValueError) as exc:
-        raise NlosError(f"{label} is not a readable .npz file: {exc}") from exc
+        with np.load(path, allow_pickle=False) as data:
+            if not hasattr(data, "files"):
+                raise NlosError(f"{label} holds a single array, not an .npz archive of "
+                                f"{', '.join(TRUTH_FILE_ARRAYS)}")
+            missing = [name for name in TRUTH_FILE_ARRAYS if name not in data.files]
+            if missing:
+                raise NlosError(f"{label} lacks the array(s) {', '.join(missing)} (it needs "
+                                f"{', '.join(TRUTH_FILE_ARRAYS)}; it holds {', '.join(data.files) or 'none'})")
+            x_m, y_m, depth, albedo = (np.asarray(data[k], np.float64) for k in TRUTH_FILE_ARRAYS)
+    except (OSError, ValueError, EOFError) as exc:
+        raise NlosError(f"{label} is not a readable .npz archive (numpy.savez of "
+                        f"{', '.join(TRUTH_FILE_ARRAYS)})") from exc
     if x_m.ndim != 1 or y_m.ndim != 1 or depth.shape != (len(y_m), len(x_m)) or albedo.shape != depth.shape:
         raise NlosError(f"{label}: depth_m and albedo must be (len(y_m), len(x_m)) = ({len(y_m)}, {len(x_m)}), "
                         f"got {depth.shape} and {albedo.shape}")
@@ -441,7 +454,7 @@ def import_tal(path: str | Path, output: str | Path, volume, voxel_size_m: float
         bins=transient.shape[1], name=f"tal-{scene}",
         description=f"imported from the y-tal capture {path.resolve()}")
     grid = volume_grid(rig)
-    truth_maps = _load_truth(Path(truth), rig, grid) if truth is not None else None
+    truth_maps = load_truth_file(truth, rig, grid) if truth is not None else None
     order = np.lexsort((pixel_index[:, 1], pixel_index[:, 0]))  # row-major pixel order, as every store
     step_ns = step_m / C_LIGHT_M_PER_NS
     metadata = {

@@ -99,9 +99,16 @@ def pixel_footprint_m(rig: Rig, wall: WallMap | None = None) -> float:
     raise NlosError("the wall map has no two neighbouring pixels with wall points; pass --pixel-bin")
 
 
+def largest_bin(rig: Rig) -> int:
+    """The largest patch side (pixels) that leaves more than one patch along the camera's longer side."""
+    camera = rig.settings.camera
+    return max(1, max(camera.width_px, camera.height_px) // 2)
+
+
 def auto_bin(rig: Rig, voxel_size_m: float, wall: WallMap | None = None) -> int:
-    """Largest patch side (pixels) whose wall patch is at most one voxel wide (at least 1)."""
-    return max(1, int(np.floor(voxel_size_m / pixel_footprint_m(rig, wall))))
+    """Largest patch side (pixels) whose wall patch is at most one voxel wide (at least 1, at most
+    :func:`largest_bin`: a small grid of wall points is not binned into a single patch)."""
+    return min(largest_bin(rig), max(1, int(np.floor(voxel_size_m / pixel_footprint_m(rig, wall)))))
 
 
 def wall_patches(rig: Rig, pixel_index: np.ndarray, wall_points: np.ndarray, wall_normals: np.ndarray,
@@ -110,10 +117,10 @@ def wall_patches(rig: Rig, pixel_index: np.ndarray, wall_points: np.ndarray, wal
     if bin_px < 1:
         raise SettingsError("pixel bin must be at least 1")
     camera = rig.settings.camera
-    if bin_px > max(camera.width_px, camera.height_px) // 2:
+    if bin_px > largest_bin(rig):
         raise SettingsError(f"--pixel-bin {bin_px} leaves at most one wall patch per image row or column of the "
                             f"{camera.width_px} x {camera.height_px} px camera, which resolves nothing; use at most "
-                            f"{max(1, max(camera.width_px, camera.height_px) // 2)}")
+                            f"{largest_bin(rig)}")
     width = camera.width_px
     block = (pixel_index[:, 0] // bin_px) * ((width + bin_px - 1) // bin_px) + pixel_index[:, 1] // bin_px
     blocks, label = np.unique(block, return_inverse=True)

@@ -318,7 +318,12 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     edge = settings.voxel_size_m or rig.settings.volume.voxel_size_m
     inputs = [source]
     wall = model.capture_wall_map(rig, source) if source.kind == "capture" else None
-    pixel_bin = settings.pixel_bin or model.auto_bin(rig, edge, wall)
+    if settings.pixel_bin:
+        pixel_bin = settings.pixel_bin
+    elif source.metadata.get("h_format") == "T_Si":
+        pixel_bin = 1  # an imported list: consecutive points need not be neighbours on the wall
+    else:
+        pixel_bin = model.auto_bin(rig, edge, wall)
     info = {"input_kind": source.kind, "pixel_bin": pixel_bin}
     if source.kind == "transient":
         if calibration_path is not None:

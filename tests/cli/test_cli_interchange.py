@@ -165,6 +165,11 @@ def test_flat_list_capture_imports_as_one_row(tmp_path):
     assert back.grid_shape is None                      # a list goes back as a list, in its order
     np.testing.assert_array_equal(back.sensor_points, grid_points())
     np.testing.assert_allclose(back.H.sum(axis=0), read_tal(src).H.sum(axis=0), rtol=1e-5)
+    # reconstruct leaves a list's points unbinned (consecutive indices need not be neighbours)
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+
+    assert load_problem(out, None, ReconstructSettings(voxel_size_m=0.2)).info["pixel_bin"] == 1
+    assert load_problem(out, None, ReconstructSettings(voxel_size_m=0.2, pixel_bin=2)).info["pixel_bin"] == 2
 
 
 @pytest.mark.parametrize("flag", [False, True])
@@ -257,6 +262,52 @@ def test_import_of_a_validation_file_with_truth(tmp_path):
     (total_a, mean_a), (total_b, mean_b) = moments(a), moments(b)
     np.testing.assert_allclose(total_b, total_a, rtol=1e-6)
     np.testing.assert_allclose(mean_b, mean_a, rtol=0, atol=1e-5)
+
+
+def _truth_file(path):
+    """A 1 cm truth map over the synthetic capture's volume box: one board at 1.4 m."""
+    x_m = np.arange(-0.595, 0.2, 0.01)
+    y_m = np.arange(-0.295, 0.3, 0.01)
+    depth = np.full((len(y_m), len(x_m)), np.nan)
+    depth[10:40, 20:50] = 1.4
+    np.savez(path, x_m=x_m, y_m=y_m, depth_m=depth, albedo=np.where(np.isfinite(depth), 1.0, 0.0))
+    return path
+
+
+def test_evaluate_at_another_voxel_size_reads_the_imported_truth_file(tmp_path):
+    """A volume on other columns than the import's is scored against the truth file the import read
+    (before: against a catalogue scene of the same name, silently); without that file, a clear
+    error."""
+    from nlospipe.stages.evaluate import evaluate
+    from nlospipe.stages.interchange import truth_on_grid
+    from nlospipe.grid import VoxelGrid
+
+    src, out, truth = tal_file(tmp_path / "a.hdf5"), tmp_path / "t.zarr", _truth_file(tmp_path / "truth.npz")
+    assert import_tal(src, out, "--truth", truth).exit_code == 0
+    volume = tmp_path / "v.zarr"
+    result = invoke("reconstruct", out, "-o", volume, "--voxel-size", "0.2", "--max-iter", "3")
+    assert result.exit_code == 0, result.output  # the automatic bin (4 at 0.2 m) is capped at 3 on 6 x 4 points
+    assert open_store(volume).metadata["model"]["pixel_bin"] == 3
+    metrics = evaluate(volume, out)
+    grid = VoxelGrid.from_dict(open_store(volume).metadata["grid"])
+    with np.load(truth) as data:
+        want = truth_on_grid(data["x_m"], data["y_m"], data["depth_m"], data["albedo"], grid)
+    assert metrics["occupied_columns"] == int(np.isfinite(want["depth_m"]).sum()) > 0
+    truth.rename(tmp_path / "moved.npz")
+    result = invoke("evaluate", volume, "--truth", out)
+    assert result.exit_code == 1 and "is not there to re-derive it" in result.text, result.output
+
+
+def test_bad_truth_files_are_named(tmp_path):
+    src = tal_file(tmp_path / "a.hdf5")
+    text = tmp_path / "notes.txt"
+    text.write_text("not numbers")
+    partial = tmp_path / "partial.npz"
+    np.savez(partial, x_m=np.zeros(3), y_m=np.zeros(3), depth_m=np.zeros((3, 3)))
+    for path, message in ((text, "is not a readable .npz archive"), (partial, "lacks the array(s) albedo")):
+        result = import_tal(src, tmp_path / "t.zarr", "--truth", path)
+        assert result.exit_code == 1 and message in result.text, result.output
+        assert "allow_pickle" not in result.text and not (tmp_path / "t.zarr").exists()
 
 
 def test_help_states_the_units():
