@@ -111,6 +111,10 @@ def reconstruct(
                     if v is not None}
     if solver_name != "nnls" and l1_weight is not None and l1_weight > 1:
         nnls_changes.pop("l1_weight")  # an ADMM weight; --solver auto would give NNLS its default
+        if solver_name == "auto":
+            console.print(f"[yellow]note[/]: --l1 {l1_weight:g} is above NNLS's range [0, 1], so it applies only "
+                          f"where --solver auto picks ADMM (captures, cubic voxels); where it picks NNLS "
+                          f"(time-resolved transients) NNLS keeps its default. Pass --solver to choose")
     try:
         solver = replace(solver, heightfield=heightfield, nonnegative=nonnegative, irl1_rounds=rounds,
                          variant=variant, precondition=precondition, **changes)

@@ -367,6 +367,9 @@ def _check_volume(volume, voxel_size_m: float) -> tuple[float, ...]:
         raise SettingsError("--volume needs 6 finite numbers MINX,MINY,MINZ,MAXX,MAXY,MAXZ (metres)")
     if any(hi <= lo for lo, hi in zip(volume[:3], volume[3:])):
         raise SettingsError(f"--volume: the maximum must exceed the minimum on every axis, got {volume}")
+    if volume[5] <= 0:
+        raise SettingsError(f"--volume: the box lies behind the wall (its largest z is {volume[5]:g} m; the hidden "
+                            f"volume is at z > 0, in front of the wall)")
     if not (math.isfinite(voxel_size_m) and voxel_size_m > 0):
         raise SettingsError(f"--voxel-size must be > 0 (metres), got {voxel_size_m}")
     return volume

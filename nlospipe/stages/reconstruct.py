@@ -444,6 +444,11 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         info["data_support_voxels"] = int(allowed.sum())
         info["signal_level"] = level
         progress.note(f"data support: {int(allowed.sum())} of {grid.size} voxels have signal at their arrival times")
+        if not allowed.any():
+            progress.note(f"warning: no voxel of the volume box has signal at its arrival times in "
+                          f"{str(input_path)!r} (its light arrives outside the box's time range, or no sample "
+                          f"is above the signal level {level:.3g}), so the volume will be empty; check the box "
+                          f"(--volume of the import) and the data")
     geom = model.transport_geometry(rig, patches, grid, time_ns, settings.kernel, voxels)
     # a P restricted by the data (coarse-to-fine, data support) is the input's own: not cached
     cache = None

@@ -117,6 +117,7 @@ def test_import_refuses_an_existing_output_unless_overwrite(tmp_path):
     (["--volume=0,0,0,1,1,x", "--voxel-size", "0.1"], "expected 6 numbers"),
     (["--volume=0,0,2,1,1,1", "--voxel-size", "0.1"], "maximum must exceed the minimum"),
     ([f"--volume={VOLUME}", "--voxel-size", "0.1", "--time-step-ns", "0.01"], "finer than the file's bins"),
+    (["--volume=-0.6,-0.3,-1.5,0.2,0.3,-0.5", "--voxel-size", "0.1"], "lies behind the wall"),
 ])
 def test_import_refuses_bad_options(tmp_path, args, message):
     src = tal_file(tmp_path / "a.hdf5")
@@ -308,6 +309,20 @@ def test_bad_truth_files_are_named(tmp_path):
         result = import_tal(src, tmp_path / "t.zarr", "--truth", path)
         assert result.exit_code == 1 and message in result.text, result.output
         assert "allow_pickle" not in result.text and not (tmp_path / "t.zarr").exists()
+
+
+def test_a_box_without_signal_and_an_l1_out_of_range_are_named(tmp_path):
+    """Reconstructing a box no light arrives from warns that the volume will be empty (it wrote an
+    empty volume without a word); an --l1 above NNLS's range under --solver auto says where it
+    applies (it was dropped without a word)."""
+    src, out = tal_file(tmp_path / "a.hdf5"), tmp_path / "far.zarr"
+    assert invoke("import", "tal", src, "-o", out, "--volume=-0.6,-0.3,6.0,0.2,0.3,6.8", "--voxel-size",
+                  "0.1").exit_code == 0
+    result = invoke("reconstruct", out, "-o", tmp_path / "v.zarr", "--max-iter", "2", "--data-support", "on",
+                    "--l1", "2")
+    assert result.exit_code == 0, result.output
+    assert "no voxel of the volume box has signal" in result.text
+    assert "above NNLS's range [0, 1]" in result.text
 
 
 def test_help_states_the_units():
