@@ -79,11 +79,12 @@ def info(
     table = Table(title="arrays", show_lines=False)
     for column in ("name", "shape", "dtype", "axes", "units"):
         table.add_column(column, overflow="fold")  # whole names even at 80 columns
+    calibrated = bool((record.get("metadata") or {}).get("calibrated_units", True))
     for name in opened.array_names():
         node = opened.group[name]
         attrs = dict(node.attrs)
         table.add_row(name, " x ".join(map(str, node.shape)), str(node.dtype), ", ".join(attrs.get("axes", [])),
-                      str(attrs.get("units", "")))
+                      shown_units(str(attrs.get("units", "")), calibrated))
     console.print(table)
     if quick:
         console.print("checksum not verified (--quick)")
@@ -91,3 +92,11 @@ def info(
         console.print("checksum not verified: a partial store gets its checksum when it is complete")
     else:
         console.print("checksum verified")
+
+
+def shown_units(units: str, calibrated: bool) -> str:
+    """An array's units as ``info`` shows them: the schema's, except that intensities and albedos
+    of data in arbitrary units (an import) say so rather than name electrons."""
+    if calibrated or not any(word in units for word in ("electrons", "albedo")):
+        return units
+    return f"the input's arbitrary units ({units} on a calibrated rig)"

@@ -39,7 +39,7 @@ import dataclasses
 import hashlib
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
@@ -48,7 +48,7 @@ from nlospipe import __version__
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.formats.tal import TalCapture, read_tal, scene_name, write_tal
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.rig.config import Rig, rig_from_dict
+from nlospipe.rig.config import LaserSettings, Rig, rig_from_dict
 from nlospipe.rig.geometry import camera_axes, laser_spot_normal, volume_grid
 from nlospipe.stores.store import check_output_path, create_store, open_store
 
@@ -442,9 +442,15 @@ def import_tal(path: str | Path, output: str | Path, volume, voxel_size_m: float
     if time_step_ns is None:
         step_m = capture.delta_t_m
     else:
-        if not (math.isfinite(time_step_ns) and time_step_ns >= native_ns * (1 - 1e-9)):
+        coarsest = next(f for f in fields(LaserSettings) if f.name == "pulse_fwhm_ns").metadata["hi"]
+        if not (math.isfinite(time_step_ns) and time_step_ns > 0):
+            raise SettingsError(f"--time-step-ns must be a positive number of ns, got {time_step_ns:g}")
+        if time_step_ns < native_ns * (1 - 1e-9):
             raise SettingsError(f"--time-step-ns {time_step_ns:g} is finer than the file's bins "
                                 f"({native_ns:.6g} ns = delta_t {capture.delta_t_m:g} m / c); give >= {native_ns:.6g}")
+        if time_step_ns > coarsest:  # the bin width is the imported rig's time resolution (its pulse width)
+            raise SettingsError(f"--time-step-ns {time_step_ns:g} is coarser than the {coarsest:g} ns time resolution "
+                                f"a rig may have; give at most {coarsest:g}")
         step_m = time_step_ns * C_LIGHT_M_PER_NS
     transient, first_edge, step_m = to_common_axis(capture, step_m)
     if first_edge < 0:

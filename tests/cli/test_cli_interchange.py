@@ -118,6 +118,9 @@ def test_import_refuses_an_existing_output_unless_overwrite(tmp_path):
     (["--volume=0,0,2,1,1,1", "--voxel-size", "0.1"], "maximum must exceed the minimum"),
     ([f"--volume={VOLUME}", "--voxel-size", "0.1", "--time-step-ns", "0.01"], "finer than the file's bins"),
     (["--volume=-0.6,-0.3,-1.5,0.2,0.3,-0.5", "--voxel-size", "0.1"], "lies behind the wall"),
+    ([f"--volume={VOLUME}", "--voxel-size", "0.1", "--time-step-ns", "0"], "must be a positive number of ns"),
+    ([f"--volume={VOLUME}", "--voxel-size", "0.1", "--time-step-ns", "-1"], "must be a positive number of ns"),
+    ([f"--volume={VOLUME}", "--voxel-size", "0.1", "--time-step-ns", "1000"], "coarser than the 50 ns"),
 ])
 def test_import_refuses_bad_options(tmp_path, args, message):
     src = tal_file(tmp_path / "a.hdf5")
@@ -323,6 +326,17 @@ def test_a_box_without_signal_and_an_l1_out_of_range_are_named(tmp_path):
     assert result.exit_code == 0, result.output
     assert "no voxel of the volume box has signal" in result.text
     assert "above NNLS's range [0, 1]" in result.text
+
+
+def test_info_of_an_import_does_not_claim_electrons(tmp_path):
+    src, out = tal_file(tmp_path / "a.hdf5"), tmp_path / "t.zarr"
+    assert import_tal(src, out).exit_code == 0
+    result = invoke("info", out)
+    assert result.exit_code == 0 and "the input's arbitrary units" in result.text, result.output
+    from nlospipe.cli.info import shown_units
+
+    assert shown_units("electrons/frame per bin", True) == "electrons/frame per bin"
+    assert shown_units("m", False) == "m"
 
 
 def test_help_states_the_units():
