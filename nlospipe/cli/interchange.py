@@ -61,6 +61,13 @@ def import_tal(
                   f"{summary.time_start_ns:.3f} to {summary.time_stop_ns:.3f} ns of total path time")
     console.print(f"  volume grid {nx} x {ny} x {nz} (x, y, z) voxels of {100 * summary.voxel_size_m:g} cm"
                   + (", with ground truth" if summary.truth else ""))
+    box = parse_volume(volume)
+    sides = [hi - lo for lo, hi in zip(box[:3], box[3:])]
+    covered = [n * summary.voxel_size_m for n in (nx, ny, nz)]
+    if any(side - cover > 1e-6 for side, cover in zip(sides, covered)):
+        console.print("  [yellow]note[/]: the voxel size does not divide the box; the grid covers "
+                      + " x ".join(f"{c:.3g}" for c in covered) + " m of the box's "
+                      + " x ".join(f"{sd:.3g}" for sd in sides) + " m (x, y, z), centred in it")
 
 
 @export_app.command("tal")

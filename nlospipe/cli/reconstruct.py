@@ -86,7 +86,8 @@ def reconstruct(
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):
-    """Reconstruct the hidden volume (albedo x coverage per voxel) with ADMM + IRL1 (paper Alg. 1)."""
+    """Reconstruct the hidden volume (albedo x coverage per voxel): ADMM + IRL1 (paper Alg. 1) on captures
+    and cubic voxels, NNLS then a solve on tilted facets on time-resolved transients (--solver auto)."""
     from dataclasses import replace
 
     from nlospipe.cli.display import RichProgress, console
@@ -143,7 +144,7 @@ def reconstruct(
 @user_errors
 def render(
     volume: Path = typer.Argument(..., help="volume store"),
-    output: Path = typer.Option(..., "-o", "--output", help="folder for the TIFF, PNG and PLY files"),
+    output: Path = typer.Option(..., "-o", "--output", help="folder for the figures: TIFF, PNG, PLY, and the volume as OME-Zarr and ImageJ TIFF"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
     relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),

@@ -517,7 +517,7 @@ def export_tal(store_path: str | Path, output: str | Path, overwrite: bool = Fal
     label = f"store {str(store.path)!r}"
     if store.kind == "volume":
         raise NlosError(f"{label} is a volume store: y-tal has no file format for reconstructions, so export tal "
-                        f"writes transient stores only (nlospipe render writes a volume as TIFF, PNG and PLY)")
+                        f"writes transient stores only (nlospipe render writes a volume as TIFF, PNG, PLY, OME-Zarr and ImageJ TIFF)")
     if store.kind != "transient":
         hint = "; pre-factor it first (nlospipe prefactor)" if store.kind == "capture" else ""
         raise NlosError(f"{label} is a {store.kind!r} store; export tal writes transient stores{hint}")

@@ -522,6 +522,8 @@ def open_store(path: str | Path, kind: str | tuple[str, ...] | None = None, *, v
         raise StoreError(f"{label} does not exist{_interrupted_swap_hint(path)}")
     if not path.is_dir():
         raise StoreError(f"{label} is not a zarr store folder")
+    if not (path / "zarr.json").exists():
+        raise StoreError(f"{label} is a folder but not an nlospipe store (it holds no zarr.json)")
     try:
         group = zarr.open_group(str(path), mode="r")
         record = dict(group.attrs).get(RECORD_KEY)

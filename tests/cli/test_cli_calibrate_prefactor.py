@@ -98,7 +98,9 @@ def test_clear_errors_for_bad_input(run, tmp_path):
         (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr",
           "--huber", "0"), "--huber (the Huber threshold) must be > 0"),
         (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", run / "capture.zarr"),
-         "already exists; pass --overwrite"),
+         "is this command's input"),
+        (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", run / "capture.zarr",
+          "--overwrite"), "is this command's input"),
     ]
     for args, message in cases:
         result = invoke(*args)

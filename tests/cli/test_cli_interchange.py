@@ -339,6 +339,14 @@ def test_info_of_an_import_does_not_claim_electrons(tmp_path):
     assert shown_units("m", False) == "m"
 
 
+def test_a_voxel_size_that_does_not_divide_the_box_is_noted(tmp_path):
+    src = tal_file(tmp_path / "a.hdf5")
+    result = invoke("import", "tal", src, "-o", tmp_path / "t.zarr", f"--volume={VOLUME}", "--voxel-size", "0.07")
+    assert result.exit_code == 0, result.output
+    assert "does not divide the box; the grid covers 0.77 x 0.56 x 0.77 m of the box's 0.8 x 0.6 x 0.8 m" in result.text
+    assert "does not divide" not in import_tal(src, tmp_path / "u.zarr").text
+
+
 def test_help_states_the_units():
     text = " ".join(runner.invoke(app, ["import", "tal", "--help"]).output.split())
     for phrase in ("MINX,MINY,MINZ,MAXX,MAXY,MAXZ in metres", "voxel edge of the volume grid, metres",

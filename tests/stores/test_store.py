@@ -360,8 +360,10 @@ def test_open_a_file(tmp_path):
 
 
 def test_open_an_empty_folder(tmp_path):
+    """A folder without zarr.json (an empty one, a folder of figures) is named as not a store, not
+    as a damaged one."""
     (tmp_path / "empty.zarr").mkdir()
-    with pytest.raises(StoreError, match="is damaged or not a zarr 3 store"):
+    with pytest.raises(StoreError, match="is a folder but not an nlospipe store"):
         open_store(tmp_path / "empty.zarr")
 
 
