@@ -292,6 +292,11 @@ def exposure_scale(store: Store, rig: Rig) -> float:
     return float(recorded) / rig.settings.sensor.integration_time_ms
 
 
+MAX_NONFINITE_SHARE = 0.5
+"""A transient's pixel with more than this share of NaN or infinite samples is left out whole; below
+it only those samples are (at zero weight)."""
+
+
 def rig_of(store: Store) -> Rig:
     if not store.rig:
         raise StoreError(f"store {str(store.path)!r} records no rig")
@@ -370,6 +375,16 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     grid = volume_grid(rig, edge, substeps)
     info["depth_substeps"] = substeps
     info["time_step_ns"] = float(np.median(np.diff(time_ns)))
+    scattered = None  # a transient's non-finite samples in otherwise usable pixels: left out one by one
+    if correlation is None:
+        nonfinite = ~np.isfinite(values)
+        usable_pixels = nonfinite.mean(axis=1) <= MAX_NONFINITE_SHARE
+        scattered = nonfinite & usable_pixels[:, None]
+        if scattered.any():
+            values = np.where(scattered, 0.0, values)
+            info["nonfinite_samples"] = int(scattered.sum())
+            progress.note(f"{int(scattered.sum())} sample(s) of {str(input_path)!r} are NaN or infinite; they are left "
+                          f"out of the fit (their pixels' other samples are used)")
     finite = np.all(np.isfinite(values), axis=1)
     info["masked_pixels"] = int((~finite).sum())
     if not finite.any():
@@ -383,6 +398,8 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     values = values / (exposure * model.pixel_gain(rig, pixel_index)[:, None])
     patches = model.wall_patches(rig, pixel_index, points, normals, pixel_bin)
     data, counts = patches.average(np.where(finite[:, None], values, 0.0), finite)
+    # a patch's sample is left out when one of its pixels had no value there (its mean would be biased)
+    excluded = None if scattered is None or not scattered.any() else patches.average(scattered, finite)[0] > 0
     margin = 3.0 * rig.settings.laser.pulse_fwhm_ns / 2.3548 if settings.kernel == "gaussian" else 0.0
     # the geometry's support on the cubic voxels (the depth steps of one voxel share its weights to
     # within a fraction of a voxel), repeated over the depth steps; the depth steps reach half a
@@ -482,6 +499,13 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         if math.isfinite(outlier_above) and time_model.on_data is None:
             outlier_samples = data > outlier_above  # left out of the fit below (zero weight)
             data = np.where(outlier_samples, 0.0, data)
+        if excluded is not None:
+            if time_model.on_data is not None:
+                raise NlosError(f"{str(input_path)!r} has NaN or infinite samples, which the time model "
+                                f"{time_model.name!r} cannot leave out one by one (it fits a transform of the "
+                                f"bins); use --time-model none")
+            window = excluded[:, reach.bins]
+            outlier_samples = window if outlier_samples is None else outlier_samples | window
         noise = noise_weights.resolve_noise_model(settings.noise_model, time_model.name, True, substeps)
         if noise == "poisson":
             if time_model.on_data is not None:

@@ -219,52 +219,97 @@ def test_an_interrupted_render_leaves_the_output_folder_as_it_was(stores, tmp_pa
     assert sorted(p.name for p in figures.iterdir()) == sorted(render_module.FILES)
 
 
+class _Notes:
+    """A progress sink that keeps the notes."""
+
+    def __init__(self):
+        self.lines = []
+
+    def note(self, line):
+        self.lines.append(line)
+
+    def task(self, *args, **kwargs):
+        from nlospipe.progress import QUIET
+
+        return QUIET.task(*args, **kwargs)
+
+
+def _edited_transient(source_path, path, edit):
+    """A copy of a transient store whose ``transient`` array is ``edit(array)`` (a new, valid store)."""
+    from nlospipe.stores.store import create_store
+
+    source = open_store(source_path)
+    transient = edit(source.array("transient").copy())
+    with create_store(path, "transient", rig=source.rig, settings=source.settings, metadata=source.metadata) as out:
+        for name in source.array_names():
+            out.put(name, transient if name == "transient" else source.array(name))
+    return path
+
+
+def _depth_maps_agree(a, b, settings, overlap=1.0):
+    """The two problems' volumes detect the same columns (at least ``overlap`` of their union in
+    common) at the same depths (within 1 cm where both detect)."""
+    from nlospipe.stages.reconstruct import solve_problem
+    from nlospipe.stages.surface import surface_maps
+
+    maps = [surface_maps(solve_problem(p, settings)[1].volume, p.grid, 0.1) for p in (a, b)]
+    assert maps[0].detected.any()
+    both = maps[0].detected & maps[1].detected
+    assert both.sum() >= overlap * (maps[0].detected | maps[1].detected).sum(), (both.sum(), (maps[0].detected | maps[1].detected).sum())
+    np.testing.assert_allclose(maps[1].peak_depth_m[both], maps[0].peak_depth_m[both], atol=0.01)
+
+
 def test_a_hot_sample_is_left_out_of_the_fit(stores, tmp_path):
     """One transient sample a million times the object's light (a hot pixel) is named in a note and
     left out of the signal level and the fit: the data support and the depth map are those of the
     clean transient. Before, the support followed it and the volume came out empty."""
     from dataclasses import replace
 
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem, solve_problem
-    from nlospipe.stages.surface import surface_maps
-    from nlospipe.stores.store import create_store
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
 
     folder, paths = stores
-    source = open_store(paths["transient"])
-    transient = source.array("transient").copy()
-    # the brightest pixel, at the bin inside the lit window where it holds least light
-    hot_pixel = int(np.argmax(transient.sum(axis=1)))
-    lit = np.flatnonzero(transient.max(axis=0) > 0)
-    hot_bin = int(lit[0] + np.argmin(transient[hot_pixel, lit[0]:lit[-1] + 1]))
-    transient[hot_pixel, hot_bin] = 1e6 * transient.max()
-    hot = tmp_path / "hot.zarr"
-    with create_store(hot, "transient", rig=source.rig, settings=source.settings, metadata=source.metadata) as out:
-        for name in source.array_names():
-            out.put(name, transient if name == "transient" else source.array(name))
+
+    def heat(transient):  # the brightest pixel, at the bin inside the lit window where it holds least light
+        hot_pixel = int(np.argmax(transient.sum(axis=1)))
+        lit = np.flatnonzero(transient.max(axis=0) > 0)
+        transient[hot_pixel, int(lit[0] + np.argmin(transient[hot_pixel, lit[0]:lit[-1] + 1]))] = 1e6 * transient.max()
+        return transient
+
+    hot = _edited_transient(paths["transient"], tmp_path / "hot.zarr", heat)
     settings = replace(ReconstructSettings(), data_support="on", max_memory_gb=2.0)
-
-    class Notes:
-        def __init__(self):
-            self.lines = []
-
-        def note(self, line):
-            self.lines.append(line)
-
-        def task(self, *args, **kwargs):
-            from nlospipe.progress import QUIET
-            return QUIET.task(*args, **kwargs)
-
-    notes = Notes()
+    notes = _Notes()
     clean_problem = load_problem(paths["transient"], None, settings)
     hot_problem = load_problem(hot, None, settings, progress=notes)
     assert hot_problem.info["outlier_samples"] >= 1 and "outlier_samples" not in clean_problem.info
     assert any("hot pixels" in line for line in notes.lines)
     assert hot_problem.info["data_support_voxels"] == clean_problem.info["data_support_voxels"] > 0
-    maps = [surface_maps(solve_problem(p, settings)[1].volume, p.grid, 0.1) for p in (clean_problem, hot_problem)]
-    assert maps[0].detected.any()
-    np.testing.assert_array_equal(maps[0].detected, maps[1].detected)
-    np.testing.assert_allclose(maps[1].peak_depth_m[maps[1].detected], maps[0].peak_depth_m[maps[0].detected],
-                               atol=0.01)
+    _depth_maps_agree(clean_problem, hot_problem, settings)
+
+
+def test_scattered_nan_samples_are_left_out_one_by_one(stores, tmp_path):
+    """NaN in 1 % of a transient's samples: only those samples are left out (each pixel used to be
+    dropped whole for one NaN, so all but a few went and the volume was garbage); a pixel that is
+    mostly NaN is still left out whole."""
+    from dataclasses import replace
+
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+
+    folder, paths = stores
+    rng = np.random.default_rng(3)
+
+    def spoil(transient):
+        transient[rng.random(transient.shape) < 0.01] = np.nan
+        transient[0, : int(0.6 * transient.shape[1])] = np.inf
+        return transient
+
+    spoilt = _edited_transient(paths["transient"], tmp_path / "nan.zarr", spoil)
+    settings = replace(ReconstructSettings(), max_memory_gb=2.0)
+    notes = _Notes()
+    problem = load_problem(spoilt, None, settings, progress=notes)
+    assert problem.info["masked_pixels"] == 1 and problem.info["nonfinite_samples"] > 0
+    assert any("are NaN or infinite" in line for line in notes.lines)
+    assert np.all(np.isfinite(problem.data))
+    _depth_maps_agree(load_problem(paths["transient"], None, settings), problem, settings, overlap=0.75)
 
 
 def test_bad_options_are_named(stores):
