@@ -68,6 +68,22 @@ def robust_peak(data: np.ndarray) -> tuple[float, int, float]:
     return (float(np.max(np.where(outlier, -np.inf, data))) if count else float(peaks[0])), count, above
 
 
+MIN_QUIET_BINS = 16
+"""Quiet bins a patch needs before its background is estimated from them."""
+
+
+def background(data: np.ndarray, quiet_bins: np.ndarray | None) -> np.ndarray:
+    """Each patch's constant background (ambient light, dark counts): the median of its samples in
+    ``quiet_bins`` (bins no path from the box reaches, :meth:`nlospipe.stages.model.Support.quiet_bins`).
+    Zeros where fewer than :data:`MIN_QUIET_BINS` bins are quiet. The median ignores a peak from
+    outside the box (the wall's own first bounce) that covers less than half of those bins. A
+    render holds exactly zero there, so it is left as it is."""
+    data = np.asarray(data)
+    if quiet_bins is None or int(np.sum(quiet_bins)) < MIN_QUIET_BINS:
+        return np.zeros(len(data))
+    return np.median(data[:, quiet_bins], axis=1)
+
+
 def signal_level(data: np.ndarray, quiet_bins: np.ndarray | None = None) -> float:
     """The level above which a sample holds signal: the larger of ``RELATIVE_LEVEL`` times the data's
     peak (:func:`robust_peak`, so one hot sample cannot raise it above the object's light) and

@@ -444,7 +444,14 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         # the signal level from the whole window (its quiet bins hold only noise), the vote over the
         # patches that hold data (an all-masked patch is zero, which is no evidence)
         seen = counts > 0
-        level = data_support.signal_level(data[seen], reach.quiet_bins(full_time_ns, margin))
+        quiet = reach.quiet_bins(full_time_ns, margin)
+        floor = data_support.background(data, quiet)
+        if np.any(floor[seen] != 0):  # a constant floor would be light everywhere, for the support and the fit
+            data = data - floor[:, None]
+            info["background"] = float(np.median(floor[seen]))
+            progress.note(f"a constant background (median {np.median(floor[seen]):.3g} per sample, measured in the "
+                          f"{int(quiet.sum())} bins no path from the box reaches) is subtracted from every patch")
+        level = data_support.signal_level(data[seen], quiet)
         _, outliers, outlier_above = data_support.robust_peak(data[seen])
         if outliers:
             info["outlier_samples"] = outliers

@@ -312,6 +312,24 @@ def test_scattered_nan_samples_are_left_out_one_by_one(stores, tmp_path):
     _depth_maps_agree(load_problem(paths["transient"], None, settings), problem, settings, overlap=0.75)
 
 
+def test_a_constant_background_is_measured_and_subtracted(stores, tmp_path):
+    """A floor of 1 % of the peak in every sample (ambient light, dark counts) is measured in the bins
+    no path from the box reaches and subtracted: support and depth map as without it. Before, the
+    data support kept every voxel and the solve fitted the floor (on boards: 0.29 recall, 26 s)."""
+    from dataclasses import replace
+
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+
+    folder, paths = stores
+    floored = _edited_transient(paths["transient"], tmp_path / "floor.zarr",
+                                lambda transient: transient + 0.01 * transient.max())
+    settings = replace(ReconstructSettings(), data_support="on", max_memory_gb=2.0)
+    clean, problem = (load_problem(path, None, settings) for path in (paths["transient"], floored))
+    assert "background" not in clean.info and problem.info["background"] > 0
+    assert problem.info["data_support_voxels"] == clean.info["data_support_voxels"]
+    _depth_maps_agree(clean, problem, settings)
+
+
 def test_bad_options_are_named(stores):
     folder, paths = stores
     for args, words in ((("--kernel", "cubic"), "--kernel"), (("--operator", "dense"), "--operator"),

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.stages.data_support import (OUTLIER_FACTOR, data_support, data_support_fine, robust_peak, signal_level,
-                                          tolerance_bins)
+from nlospipe.stages.data_support import (MIN_QUIET_BINS, OUTLIER_FACTOR, background, data_support,
+                                          data_support_fine, robust_peak, signal_level, tolerance_bins)
 from nlospipe.transport.operator import TimeBins, TransportGeometry, build_sparse
 
 LASER, SPOT, CAMERA, NORMAL = (np.array(v, float) for v in ([1.1, 0, 2.0], [-0.7, 0, 0], [1.0, 0, 2.0], [0, 0, 1.0]))
@@ -112,3 +112,17 @@ def test_one_hot_sample_neither_sets_the_level_nor_empties_the_support():
     bright = data.copy()
     bright[3] *= 0.5 * OUTLIER_FACTOR
     assert robust_peak(bright)[1] == 0
+
+
+def test_the_background_is_the_median_of_the_quiet_bins():
+    data = np.zeros((3, 100))
+    data[0] += 2.0
+    data[1, 10:20] = 50.0      # a peak from outside the box in a quarter of the quiet bins
+    data[:, 60:70] = 1000.0    # the object's light, outside the quiet bins
+    quiet = np.zeros(100, bool)
+    quiet[:40] = True
+    np.testing.assert_array_equal(background(data, quiet), [2.0, 0.0, 0.0])
+    few = np.zeros(100, bool)
+    few[: MIN_QUIET_BINS - 1] = True
+    np.testing.assert_array_equal(background(data, few), [0.0, 0.0, 0.0])
+    np.testing.assert_array_equal(background(data, None), [0.0, 0.0, 0.0])
