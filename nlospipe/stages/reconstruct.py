@@ -292,6 +292,17 @@ def exposure_scale(store: Store, rig: Rig) -> float:
     return float(recorded) / rig.settings.sensor.integration_time_ms
 
 
+POOR_FIT_RESIDUAL = 0.95
+"""Above this relative data residual the volume explains under 10 % of the data's energy, and
+``reconstruct`` warns. The validation renders end at 0.04-0.15 with the default; the paper rig's
+10-frame PMD capture (the demo), where noise dominates, at 0.81."""
+
+NEGATIVE_RELATIVE = 1e-3
+"""An imported sample below ``-NEGATIVE_RELATIVE`` times the peak counts as negative."""
+
+NEGATIVE_SHARE = 1e-3
+"""Above this share of negative samples an imported transient is warned about."""
+
 MAX_NONFINITE_SHARE = 0.5
 """A transient's pixel with more than this share of NaN or infinite samples is left out whole; below
 it only those samples are (at zero weight)."""
@@ -342,6 +353,15 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         correlation = None
         if not np.any(np.nan_to_num(values)):
             progress.note(f"warning: the transient {str(input_path)!r} is all zero: there is no signal to reconstruct")
+        elif not source.metadata.get("calibrated_units", True):  # an import: a histogram of light, >= 0
+            finite_values = values[np.isfinite(values)]
+            peak = float(np.abs(finite_values).max()) if finite_values.size else 0.0
+            negative = finite_values < -NEGATIVE_RELATIVE * peak
+            if negative.mean() > NEGATIVE_SHARE:
+                progress.note(f"warning: {100 * negative.mean():.2g} % of the samples of {str(input_path)!r} are "
+                              f"negative (down to {finite_values.min() / peak:.2g} of the peak); a transient of "
+                              f"light is not, so the fit will be poor: check the input (a background taken off "
+                              f"twice?)")
     else:
         if calibration_path is None:
             raise NlosError(f"{str(input_path)!r} is a capture store: pass --calibration CALIB.zarr "
@@ -612,10 +632,11 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
 
 def relative_residual(problem: Problem, volume: np.ndarray) -> float:
     """``||A v - b|| / ||b||`` of a volume on the problem's grid (NaN for empty data)."""
-    b_norm = float(np.linalg.norm(problem.data))
+    data = np.asarray(problem.data, np.float64)  # in float64: data near 1e30 or 1e-30 overflow float32 norms
+    b_norm = float(np.linalg.norm(data))
     if b_norm == 0:
         return float("nan")
-    return float(np.linalg.norm(problem.data_op.forward(np.asarray(volume, np.float32)) - problem.data)) / b_norm
+    return float(np.linalg.norm(problem.data_op.forward(np.asarray(volume, np.float32)).astype(np.float64) - data)) / b_norm
 
 
 def _solve(method: str, problem: Problem, solver: ADMMSettings, nnls: NNLSSettings, coarse: CoarseStage | None,
@@ -774,6 +795,10 @@ def reconstruct(input_path: str | Path, output: str | Path, calibration_path: st
                       f"{[i + 1 for i, c in enumerate(result.converged_rounds) if not c]}")
     progress.note(f"{method}: {convergence['iterations']} iterations, relative data residual "
                   f"{convergence['relative_residual']:.3f}")
+    if convergence["relative_residual"] > POOR_FIT_RESIDUAL:
+        progress.note(f"warning: the volume explains only {100 * (1 - convergence['relative_residual'] ** 2):.1f} % of "
+                      f"the data's energy (relative residual {convergence['relative_residual']:.3f}); what it detects "
+                      f"may be noise. Check that the box and the time axis fit the data")
     with create_store(output, "volume", rig=problem.rig.to_dict(),
                       settings={"model": asdict(settings), "solver": asdict(solver), "nnls": asdict(nnls)},
                       inputs=problem.inputs, metadata=metadata, overwrite=overwrite) as out:

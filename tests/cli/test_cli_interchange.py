@@ -326,6 +326,7 @@ def test_a_box_without_signal_and_an_l1_out_of_range_are_named(tmp_path):
     assert result.exit_code == 0, result.output
     assert "no voxel of the volume box has signal" in result.text
     assert "above NNLS's range [0, 1]" in result.text
+    assert "the volume explains only 0.0 % of the data's energy" in result.text
 
 
 def test_info_of_an_import_does_not_claim_electrons(tmp_path):
@@ -345,6 +346,19 @@ def test_a_voxel_size_that_does_not_divide_the_box_is_noted(tmp_path):
     assert result.exit_code == 0, result.output
     assert "does not divide the box; the grid covers 0.77 x 0.56 x 0.77 m of the box's 0.8 x 0.6 x 0.8 m" in result.text
     assert "does not divide" not in import_tal(src, tmp_path / "u.zarr").text
+
+
+def test_negative_samples_of_an_import_are_warned_about(tmp_path):
+    h = np.random.default_rng(1).random((BINS, SX * SY)).astype(np.float32)
+    h[::7] *= -1.0  # every seventh bin negative
+    src, out = tal_file(tmp_path / "a.hdf5", H=h), tmp_path / "t.zarr"
+    assert import_tal(src, out).exit_code == 0
+    result = invoke("reconstruct", out, "-o", tmp_path / "v.zarr", "--max-iter", "2")
+    assert result.exit_code == 0 and "of the samples" in result.text and "are negative" in result.text, result.output
+    clean = tal_file(tmp_path / "b.hdf5")
+    assert import_tal(clean, tmp_path / "u.zarr").exit_code == 0
+    assert "are negative" not in invoke("reconstruct", tmp_path / "u.zarr", "-o", tmp_path / "w.zarr",
+                                        "--max-iter", "2").text
 
 
 def test_help_states_the_units():
