@@ -61,6 +61,9 @@ def import_tal(
                   f"{summary.time_start_ns:.3f} to {summary.time_stop_ns:.3f} ns of total path time")
     console.print(f"  volume grid {nx} x {ny} x {nz} (x, y, z) voxels of {100 * summary.voxel_size_m:g} cm"
                   + (", with ground truth" if summary.truth else ""))
+    if nx * ny * nz > LARGE_GRID_VOXELS:
+        console.print(f"  [yellow]note[/]: the grid holds {nx * ny * nz:.3g} voxels; reconstruct refuses grids whose "
+                      f"operator would not fit --max-memory, so a coarser --voxel-size is likely needed")
     box = parse_volume(volume)
     sides = [hi - lo for lo, hi in zip(box[:3], box[3:])]
     covered = [n * summary.voxel_size_m for n in (nx, ny, nz)]
@@ -68,6 +71,11 @@ def import_tal(
         console.print("  [yellow]note[/]: the voxel size does not divide the box; the grid covers "
                       + " x ".join(f"{c:.3g}" for c in covered) + " m of the box's "
                       + " x ".join(f"{sd:.3g}" for sd in sides) + " m (x, y, z), centred in it")
+
+
+LARGE_GRID_VOXELS = 20_000_000
+"""Voxels above which the import says the grid is likely too large to reconstruct (the validation
+grid at 5 cm has 36 000 cubic voxels, 180 000 with its depth steps)."""
 
 
 @export_app.command("tal")

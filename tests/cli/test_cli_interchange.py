@@ -346,6 +346,8 @@ def test_a_voxel_size_that_does_not_divide_the_box_is_noted(tmp_path):
     assert result.exit_code == 0, result.output
     assert "does not divide the box; the grid covers 0.77 x 0.56 x 0.77 m of the box's 0.8 x 0.6 x 0.8 m" in result.text
     assert "does not divide" not in import_tal(src, tmp_path / "u.zarr").text
+    fine = invoke("import", "tal", src, "-o", tmp_path / "f.zarr", f"--volume={VOLUME}", "--voxel-size", "0.002")
+    assert fine.exit_code == 0 and "a coarser --voxel-size is likely needed" in fine.text, fine.output
 
 
 def test_negative_samples_of_an_import_are_warned_about(tmp_path):
