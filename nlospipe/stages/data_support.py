@@ -49,23 +49,49 @@ OUTLIER_RANK = 5
 each hold one)."""
 
 
+MIN_OUTLIER_PATCHES = 20
+"""Patches below which no sample is called an outlier (with a few patches the fifth-brightest says
+little about the brightest)."""
+
+
+def outliers(data: np.ndarray) -> tuple[np.ndarray, float]:
+    """``(mask, above)``: the samples of ``data`` (B, T) that are outliers, and the level they exceed.
+
+    An outlier (a glitch, a cosmic ray, one hot reading) is above ``above`` =
+    :data:`OUTLIER_FACTOR` times the :data:`OUTLIER_RANK`-th largest of the patches' peaks, and
+    alone in time: above :data:`OUTLIER_FACTOR` times every sample two and three bins away in its
+    patch (the import's shift onto the total path time may split a one-bin spike over two bins).
+    Light from a surface spreads over more bins (the surface's spread of path lengths), so a bright
+    real peak, of a surface beside the wall for instance, is not taken for one; a point-like object
+    whose light falls within two bins and outshines the rest tenfold would be. None with fewer than
+    :data:`MIN_OUTLIER_PATCHES` patches (``above`` is then ``inf``).
+    """
+    data = np.asarray(data)
+    mask = np.zeros(data.shape, bool)
+    if data.ndim != 2 or len(data) < MIN_OUTLIER_PATCHES or data.shape[1] < 3:
+        return mask, math.inf
+    peaks = np.sort(data.max(axis=1))[::-1]
+    reference = float(peaks[OUTLIER_RANK - 1])
+    if reference <= 0:
+        return mask, math.inf
+    above = OUTLIER_FACTOR * reference
+    padded = np.pad(np.abs(data), ((0, 0), (3, 3)), constant_values=0.0)
+    n = data.shape[1]
+    around = np.maximum.reduce([padded[:, 3 + k:3 + k + n] for k in (-3, -2, 2, 3)])
+    mask = (data > above) & (data > OUTLIER_FACTOR * around)
+    return mask, above
+
+
 def robust_peak(data: np.ndarray) -> tuple[float, int, float]:
-    """``(top, outliers, above)``: the largest sample of ``data`` (B, T) that is not an outlier, the
-    count of outliers, and the value above which a sample is one: :data:`OUTLIER_FACTOR` times the
-    :data:`OUTLIER_RANK`-th largest of the patches' peaks (``inf`` when that is not positive). On
-    the validation renders the brightest patch is at most 1.31 times the fifth, so clean data keep
-    their maximum."""
+    """``(top, count, above)``: the largest sample of ``data`` (B, T) that is not an outlier
+    (:func:`outliers`), the count of outliers, and the level they exceed. On the validation renders
+    the brightest patch is at most 1.31 times the fifth, so clean data keep their maximum."""
     data = np.asarray(data)
     if not data.size:
         return 0.0, 0, math.inf
-    peaks = np.sort(data.reshape(len(data), -1).max(axis=1))[::-1]
-    reference = float(peaks[min(OUTLIER_RANK, peaks.size) - 1])
-    if reference <= 0:
-        return float(peaks[0]), 0, math.inf
-    above = OUTLIER_FACTOR * reference
-    outlier = data > above
-    count = int(outlier.sum())
-    return (float(np.max(np.where(outlier, -np.inf, data))) if count else float(peaks[0])), count, above
+    mask, above = outliers(data)
+    count = int(mask.sum())
+    return float(np.max(np.where(mask, -np.inf, data))) if count else float(np.max(data)), count, above
 
 
 MIN_QUIET_BINS = 16

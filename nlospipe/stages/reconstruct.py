@@ -308,6 +308,17 @@ MAX_NONFINITE_SHARE = 0.5
 it only those samples are (at zero weight)."""
 
 
+def resolve_pixel_bin(settings: ReconstructSettings, source: Store, rig: Rig, edge_m: float, wall) -> int:
+    """The wall binning: ``settings.pixel_bin`` when given; else 1 for an imported list of points
+    (``h_format`` T_Si: consecutive points need not be neighbours on the wall); else the largest
+    patch at most one voxel wide (:func:`nlospipe.stages.model.auto_bin`)."""
+    if settings.pixel_bin:
+        return settings.pixel_bin
+    if source.metadata.get("h_format") == "T_Si":
+        return 1
+    return model.auto_bin(rig, edge_m, wall)
+
+
 def rig_of(store: Store) -> Rig:
     if not store.rig:
         raise StoreError(f"store {str(store.path)!r} records no rig")
@@ -334,12 +345,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     edge = settings.voxel_size_m or rig.settings.volume.voxel_size_m
     inputs = [source]
     wall = model.capture_wall_map(rig, source) if source.kind == "capture" else None
-    if settings.pixel_bin:
-        pixel_bin = settings.pixel_bin
-    elif source.metadata.get("h_format") == "T_Si":
-        pixel_bin = 1  # an imported list: consecutive points need not be neighbours on the wall
-    else:
-        pixel_bin = model.auto_bin(rig, edge, wall)
+    pixel_bin = resolve_pixel_bin(settings, source, rig, edge, wall)
     info = {"input_kind": source.kind, "pixel_bin": pixel_bin}
     if source.kind == "transient":
         if calibration_path is not None:
@@ -395,8 +401,12 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     grid = volume_grid(rig, edge, substeps)
     info["depth_substeps"] = substeps
     info["time_step_ns"] = float(np.median(np.diff(time_ns)))
+    # an exact transient (a histogram of light: a render, an import) may have single bad samples, a
+    # background floor and glitches; a recovered one (prefactor) rings in time and is fitted through
+    # a transform of its bins, so those rules are for exact transients only
+    light = correlation is None and source.metadata.get("method", "exact") == "exact"
     scattered = None  # a transient's non-finite samples in otherwise usable pixels: left out one by one
-    if correlation is None:
+    if light:
         nonfinite = ~np.isfinite(values)
         usable_pixels = nonfinite.mean(axis=1) <= MAX_NONFINITE_SHARE
         scattered = nonfinite & usable_pixels[:, None]
@@ -457,6 +467,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         correlation = correlation[:, reach.bins]
     voxels = reach.active if active is None else (active if reach.active is None else active & reach.active)
     outlier_above = math.inf
+    subtracted = None  # the background taken off each patch, for the noise weights (its shot noise stays)
     if carve:
         if correlation is not None:
             raise SettingsError("--data-support applies to transient input only (a capture's data are not "
@@ -465,19 +476,25 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         # patches that hold data (an all-masked patch is zero, which is no evidence)
         seen = counts > 0
         quiet = reach.quiet_bins(full_time_ns, margin)
-        floor = data_support.background(data, quiet)
-        if np.any(floor[seen] != 0):  # a constant floor would be light everywhere, for the support and the fit
-            data = data - floor[:, None]
-            info["background"] = float(np.median(floor[seen]))
-            progress.note(f"a constant background (median {np.median(floor[seen]):.3g} per sample, measured in the "
-                          f"{int(quiet.sum())} bins no path from the box reaches) is subtracted from every patch")
+        if light:
+            floor = data_support.background(data, quiet)
+            if np.any(floor[seen] != 0):  # a constant floor would be light everywhere, for the support and the fit
+                data = data - floor[:, None]
+                subtracted = floor
+                info["background"] = float(np.median(floor[seen]))
+                progress.note(f"a constant background (median {np.median(floor[seen]):.3g} per sample, measured in "
+                              f"the {int(quiet.sum())} bins no path from the box reaches) is subtracted from every "
+                              f"patch")
         level = data_support.signal_level(data[seen], quiet)
-        _, outliers, outlier_above = data_support.robust_peak(data[seen])
+        _, outliers, above = data_support.robust_peak(data[seen])
         if outliers:
             info["outlier_samples"] = outliers
-            progress.note(f"{outliers} sample(s) of the transient exceed {data_support.OUTLIER_FACTOR:g} times the "
-                          f"peak of its {data_support.OUTLIER_RANK}th brightest wall patch (hot pixels?); they are "
-                          f"left out of the signal level and of the fit: check the input")
+            outlier_above = above if light else math.inf  # a recovered transient's fit takes every bin
+            progress.note(f"{outliers} sample(s) of the transient stand out, alone in time, above "
+                          f"{data_support.OUTLIER_FACTOR:g} times the peak of its {data_support.OUTLIER_RANK}th "
+                          f"brightest wall patch (glitches? hot pixels?); they do not set the signal level"
+                          + (" and are left out of the fit" if light else ", but the fit still sees them")
+                          + ": check the input")
         with progress.task("data support", total=1) as advance:
             allowed = data_support.data_support_fine(
                 data[seen][:, reach.bins], time_ns, patches.points[seen], patches.normals[seen], grid, substeps,
@@ -524,10 +541,10 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         data = data[:, reach.bins] if time_model.on_data is None else data @ time_model.on_data.T
         info["time_model_rank"] = int(data.shape[1])
         if math.isfinite(outlier_above) and time_model.on_data is None:
-            outlier_samples = data > outlier_above  # left out of the fit below (zero weight)
+            outlier_samples = data_support.outliers(data)[0]  # left out of the fit below (zero weight)
             data = np.where(outlier_samples, 0.0, data)
         if excluded is not None:
-            if time_model.on_data is not None:
+            if time_model.on_data is not None:  # only with --time-model set for an exact transient
                 raise NlosError(f"{str(input_path)!r} has NaN or infinite samples, which the time model "
                                 f"{time_model.name!r} cannot leave out one by one (it fits a transform of the "
                                 f"bins); use --time-model none")
@@ -538,7 +555,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             if time_model.on_data is not None:
                 raise SettingsError(f"--noise-model poisson weighs time bins; the time model {time_model.name!r} "
                                     f"fits a transform of them (use --noise-model uniform, or --time-model none)")
-            row_weights = noise_weights.poisson_weights(data)
+            row_weights = noise_weights.poisson_weights(data if subtracted is None else data + subtracted[:, None])
             data_op = Compose([Multiply(data_op.oshape, row_weights), data_op])
             data = data * row_weights
         info["noise_model"] = noise
@@ -610,7 +627,7 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
         return None
     coarse_edge = factor * fine.voxel_size[0]
     wall = model.capture_wall_map(rig, source) if source.kind == "capture" else None
-    pixel_bin = settings.pixel_bin or model.auto_bin(rig, fine.voxel_size[0], wall)
+    pixel_bin = resolve_pixel_bin(settings, source, rig, fine.voxel_size[0], wall)
     problem = load_problem(input_path, calibration_path,
                            replace(settings, voxel_size_m=coarse_edge, pixel_bin=pixel_bin, coarse_factor=1,
                                    depth_substeps=1, solver="admm"), progress)  # the coarse solve is ADMM's

@@ -21,9 +21,10 @@ The last two are :mod:`nlospipe.stages.volume_export`'s.
 Images are (y, x) with y up (row 0 at the top is the largest y), x to the right, as seen
 from the wall looking into the hidden volume.
 
-All files are written into a hidden folder beside the output first and moved into it once every
-one is complete, so an interrupted ``render`` leaves the output folder as it was. The output may
-not be an nlospipe store (figures written into one would damage it).
+All files are written into a hidden folder inside the output first and moved into place once
+every one is complete, so a ``render`` interrupted while it computes leaves the output folder as
+it was (one stopped during the last moves may have replaced some files and not others). The
+output may not be an nlospipe store (figures written into one would damage it).
 """
 
 from __future__ import annotations
@@ -100,12 +101,14 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     existing = [name for name in FILES if (out / name).exists()]
     if existing and not overwrite:
         raise OutputExistsError(f"{str(out)!r} already holds {', '.join(existing)}; pass --overwrite to replace them")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = out.parent / f".{out.name}.render-{uuid.uuid4().hex[:12]}"
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    staging = out / f".render-{uuid.uuid4().hex[:12]}"  # inside the output: the moves stay on its filesystem
     staging.mkdir()
+    moved = False
     try:
         maps = _write_figures(store, volume_path, grid, staging, threshold, relative)
-        out.mkdir(exist_ok=True)
+        moved = True
         for name in FILES:  # every file is complete: move them in (a folder replaces its namesake)
             target = out / name
             if target.is_dir():
@@ -113,6 +116,8 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
             (staging / name).replace(target)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+        if created and not moved:
+            shutil.rmtree(out, ignore_errors=True)  # the folder this call made, still empty
     return [out / name for name in FILES], maps
 
 

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -217,6 +220,17 @@ def test_an_interrupted_render_leaves_the_output_folder_as_it_was(stores, tmp_pa
     monkeypatch.setattr(render_module, "write_ply", real_ply)
     assert run("render", volume, "-o", figures)[0] == 0
     assert sorted(p.name for p in figures.iterdir()) == sorted(render_module.FILES)
+    # an output folder on another filesystem than its parent (a link into /dev/shm): staged inside it
+    shm = Path("/dev/shm")
+    if shm.is_dir() and os.access(shm, os.W_OK):
+        elsewhere = Path(tempfile.mkdtemp(dir=shm))
+        try:
+            (tmp_path / "link").symlink_to(elsewhere)
+            code, out = run("render", volume, "-o", tmp_path / "link")
+            assert code == 0, out
+            assert sorted(p.name for p in elsewhere.iterdir()) == sorted(render_module.FILES)
+        finally:
+            shutil.rmtree(elsewhere, ignore_errors=True)
 
 
 class _Notes:
@@ -236,11 +250,13 @@ class _Notes:
 
 def _edited_transient(source_path, path, edit):
     """A copy of a transient store whose ``transient`` array is ``edit(array)`` (a new, valid store)."""
+    from nlospipe.stores.schema import OPTIONAL_ARRAYS
     from nlospipe.stores.store import create_store
 
     source = open_store(source_path)
     transient = edit(source.array("transient").copy())
-    with create_store(path, "transient", rig=source.rig, settings=source.settings, metadata=source.metadata) as out:
+    with create_store(path, "transient", rig=source.rig, settings=source.settings, metadata=source.metadata,
+                      extra_specs=OPTIONAL_ARRAYS["transient"]) as out:
         for name in source.array_names():
             out.put(name, transient if name == "transient" else source.array(name))
     return path
@@ -407,6 +423,15 @@ def test_time_model_of_a_prefactored_transient(stores):
     volume = folder / "volume-response.zarr"
     assert run("reconstruct", prefactored, "-o", volume, *FAST)[0] == 0
     assert open_store(volume).metadata["model"]["time_model"] == "weighted"
+    # the rules for transients of light leave a recovered one alone: its quiet bins ring, so no
+    # background is taken off; a NaN sample drops its pixel, since the metric mixes every bin
+    carved = load_problem(prefactored, None, ReconstructSettings(data_support="on", max_memory_gb=2.0))
+    assert "background" not in carved.info
+    spoilt = _edited_transient(prefactored, folder / "prefactored-nan.zarr",
+                               lambda transient: np.where(np.arange(transient.size).reshape(transient.shape) == 30,
+                                                          np.nan, transient))
+    problem = load_problem(spoilt, None, ReconstructSettings())
+    assert problem.info["masked_pixels"] == 1 and "nonfinite_samples" not in problem.info
 
 
 @pytest.mark.parametrize("rel_lambda", ["0.003", "0.1"])

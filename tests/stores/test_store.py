@@ -306,19 +306,24 @@ def test_overwrite_refuses_a_folder_that_is_not_a_store(tmp_path):
     assert check_output_path(store, overwrite=True) == store  # a store of ours is replaced as before
 
 
-def test_the_input_cannot_be_the_output(tmp_path):
+def test_the_input_cannot_be_the_output(tmp_path, monkeypatch):
     """Writing onto a command's own input would destroy it: refused before anything is done, with
-    or without --overwrite, whether the input is given as a store or a path."""
+    or without --overwrite, whether the input is given as a store or a path, relative, through a
+    link or with '..' in it."""
     path = tmp_path / "in.zarr"
     write(path, "calibration")
     old = open_store(path).record
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "link.zarr").symlink_to(path)
+    monkeypatch.chdir(tmp_path / "sub")
     for overwrite in (False, True):
         with pytest.raises(StoreError, match="is this command's input"):
             check_output_path(path, overwrite, [tmp_path / "other.zarr", path])
-        with pytest.raises(StoreError, match="is this command's input"):
-            with create_store(tmp_path / "." / "in.zarr", "volume", rig=None, settings={}, inputs=[open_store(path)],
-                              overwrite=overwrite):
-                pass
+        for output in (Path("../in.zarr"), tmp_path / "link.zarr", tmp_path / "sub" / ".." / "in.zarr"):
+            with pytest.raises(StoreError, match="is this command's input"):
+                with create_store(output, "volume", rig=None, settings={}, inputs=[open_store(path)],
+                                  overwrite=overwrite):
+                    pass
     assert open_store(path, verify=True).record == old
 
 
