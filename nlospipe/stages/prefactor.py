@@ -88,7 +88,7 @@ class PrefactorInput:
 def load_inputs(capture, calibration, geometry: str = "auto") -> PrefactorInput:
     """Check that the two stores belong together and gather the arrays (masking bad pixels)."""
     check_same_rig(capture.rig, calibration.rig, f"the capture {str(capture.path)!r}",
-                   f"the calibration {str(calibration.path)!r}", sections=("camera", "laser", "wall", "pmd"))
+                   f"the calibration {str(calibration.path)!r}")
     freqs, cal_freqs = capture.array("frequencies_mhz"), calibration.array("frequencies_mhz")
     if freqs.shape != cal_freqs.shape or not np.allclose(freqs, cal_freqs):
         raise NlosError(f"mismatched frequencies: the capture has {len(freqs)}, the calibration {len(cal_freqs)} "

@@ -326,8 +326,11 @@ def rig_of(store: Store) -> Rig:
 
 
 def _check_same_rig(a: Store, b: Store) -> None:
-    """The capture and the calibration must come from the same rig geometry and PMD settings."""
-    for section in ("camera", "laser", "wall", "pmd"):
+    """The capture and the calibration must come from the same rig: geometry, PMD and sensor
+    settings (the sensor's gain and integration time scale ``C``; a calibration of another sensor
+    setting gives the volume the wrong albedo, as a walkthrough measured: a 14-bit sensor read
+    through a 12-bit calibration scored an albedo scale of 2.04 against 5.39)."""
+    for section in ("camera", "laser", "wall", "pmd", "sensor"):  # calibrate's RIG_SECTIONS
         if (a.rig or {}).get(section) != (b.rig or {}).get(section):
             raise NlosError(f"mismatched rig: the [{section}] settings of {str(a.path)!r} and {str(b.path)!r} differ; "
                             f"calibrate on the rig the capture was taken with")

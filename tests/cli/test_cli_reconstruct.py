@@ -123,10 +123,22 @@ def test_wrong_store_kind_is_named(stores):
     assert code == 1 and "'capture' store" in out and "'volume'" in out
 
 
-def test_a_calibration_of_another_rig_is_refused(stores):
+def test_a_calibration_of_another_rig_is_refused(stores, tmp_path):
     folder, paths = stores
     code, out = run("reconstruct", paths["capture"], "--calibration", paths["paper_calib"], "-o", folder / "x.zarr")
     assert code == 1 and "mismatched rig" in out
+    # another sensor setting (ADC depth) only: its C has another gain, so the albedo would be wrong
+    other = tmp_path / "adc14.toml"
+    text = Path(SMALL).read_text()
+    assert "adc_bits = 12" in text
+    other.write_text(text.replace("adc_bits = 12", "adc_bits = 14").replace(
+        '"../correlation/', f'"{Path(SMALL).parent.parent / "correlation"}/'))
+    capture = tmp_path / "c14.zarr"
+    assert run("simulate", "capture", "--rig", other, "--scene", "letters", "--frames", "2", "-o", capture)[0] == 0
+    for command in (("reconstruct", capture, "--calibration", paths["calib"], "-o", tmp_path / "v.zarr"),
+                    ("prefactor", capture, "--calibration", paths["calib"], "-o", tmp_path / "t.zarr")):
+        code, out = run(*command)
+        assert code == 1 and "the [sensor] settings" in out, (command[0], out)
 
 
 def test_memory_limit_suggests_the_procedural_operator(stores):
