@@ -20,9 +20,11 @@ def batch(
     workers: int = typer.Option(2, "--workers", help="local cluster: worker processes (one thread each)"),
     json_path: Optional[Path] = typer.Option(None, "--json", help="summary as JSON (default: OUTPUT_DIR/batch.json)"),
 ):
-    """Run prefactor -> reconstruct -> render -> evaluate for every capture of MANIFEST, captures in parallel.
+    """Run the manifest's stages (prefactor -> reconstruct -> render by default; evaluate when listed) for every
+    capture of MANIFEST, captures in parallel.
 
     A rerun skips stages whose inputs and settings are unchanged; a failed capture does not stop the others."""
+    from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
     from rich.table import Table
 
@@ -54,7 +56,7 @@ def batch(
         messages = [f"{r['stage']}: {r['message']}" for r in results if r["status"] in ("failed", "not run")]
         failed += any(r["status"] == "failed" for r in results)
         table.add_row(name, *(by_stage.get(s, {}).get("status", "-") for s in plan["stages"]),
-                      f"{sum(r['seconds'] for r in results):.1f}", "; ".join(messages))
+                      f"{sum(r['seconds'] for r in results):.1f}", escape("; ".join(messages)))  # "[camera]" is text
     console.print(table)
     out = json_path or Path(plan["output_dir"]) / "batch.json"
     out.parent.mkdir(parents=True, exist_ok=True)

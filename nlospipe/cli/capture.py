@@ -44,7 +44,7 @@ def capture(
     port: Optional[str] = typer.Option(None, "--port", help="usb: serial port of the modulation unit (overrides "
                                                             "the profile)"),
     sim_fault: Optional[list[str]] = typer.Option(None, "--sim-fault",
-                                                  help="sim: inject a fault KIND[@AT][xCOUNT], e.g. usb-disconnect@40, "
+                                                  help="sim: inject a fault KIND\\[@AT]\\[xCOUNT], e.g. usb-disconnect@40, "
                                                        "serial-timeout@10x5, short-frame@7, corrupt-header@7, "
                                                        "usb-absent, serial-absent (see docs/devices.md)"),
     resume: bool = typer.Option(False, "--resume", metavar="", help="continue the partial store at -o, or an interrupted "

@@ -37,11 +37,11 @@ def _scene_settings(scene, frames, seed, ambient, samples_per_voxel):
 @user_errors
 def capture(
     rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
-    scene: Optional[str] = typer.Option(None, "--scene", help=SCENE_HELP + " [default: letters]"),
+    scene: Optional[str] = typer.Option(None, "--scene", help=SCENE_HELP + " (default: letters)"),
     frames: int = typer.Option(10, "--frames", help=FRAMES_HELP),
     seed: int = typer.Option(0, "--seed", help=SEED_HELP),
     ambient: bool = typer.Option(True, "--ambient/--no-ambient", metavar="", help=AMBIENT_HELP),
-    samples_per_voxel: Optional[int] = typer.Option(None, "--samples-per-voxel", help=SAMPLES_HELP + " [default: 4]"),
+    samples_per_voxel: Optional[int] = typer.Option(None, "--samples-per-voxel", help=SAMPLES_HELP + " (default: 4)"),
     from_transient: Optional[Path] = typer.Option(
         None, "--from-transient",
         help="instead of a scene, measure the light of this transient store (an imported render, for example) "

@@ -3,7 +3,8 @@
 A manifest (TOML; paths relative to its folder) names the captures, the stages and their settings::
 
     output_dir = "run/batch"                  # default: the manifest's folder / "batch"
-    stages = ["prefactor", "reconstruct", "render", "evaluate"]   # any of these, in this order
+    stages = ["prefactor", "reconstruct", "render", "evaluate"]   # any of these, in this order; default:
+                                              # prefactor, reconstruct, render (evaluate needs truth)
     calibration = "run/calib.zarr"            # for captures (prefactor, or reconstruct of C P)
     cache_dir = "run/batch/operators"         # default: <output_dir>/operators, shared by every task
 

@@ -115,3 +115,15 @@ def test_short_version_flag_and_shell_completion(monkeypatch):
     monkeypatch.setattr(typer.completion, "_get_shell_name", lambda: "bash")
     result = runner.invoke(app, ["--show-completion"], prog_name="nlospipe")
     assert result.exit_code == 0 and "_nlospipe_completion" in result.output and "complete" in result.output
+
+
+def test_bracketed_words_survive_in_help_texts():
+    """The help is rendered as rich markup: a [bracketed] word in it was dropped (--sim-fault's
+    syntax, the [default: ...] notes a walkthrough found missing)."""
+    from nlospipe.cli import app
+
+    runner = CliRunner()
+    capture = " ".join(runner.invoke(app, ["capture", "--help"], env={"COLUMNS": "200"}).output.split())
+    assert "KIND[@AT][xCOUNT]" in capture
+    simulate = " ".join(runner.invoke(app, ["simulate", "capture", "--help"], env={"COLUMNS": "200"}).output.split())
+    assert "(default: letters)" in simulate and "(default: 4)" in simulate
