@@ -195,6 +195,9 @@ def evaluate(
         typer.echo(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
                                for k, v in metrics.items()}))
         return
+    if metrics.get("truth_is_the_input") is False:
+        console.print(f"[yellow]warning[/]: {str(volume)!r} was not reconstructed from {str(truth)!r} (nor from a "
+                      f"store made from it); its scene may be another, and then so are these metrics")
     if metrics.get("detected_columns") == 0:
         console.print(f"warning: no column reaches the detection threshold ({metrics['threshold']:.4g}): the depth "
                       f"map is empty and the depth metrics are undefined; lower --threshold, or read the volume "

@@ -186,6 +186,32 @@ def check_same_scene_geometry(volume_store, truth_store) -> None:
                             f"store the volume was reconstructed from")
 
 
+def derived_from(store, ancestor_id: str, depth: int = 4) -> bool | None:
+    """Whether ``store`` was made from the store with id ``ancestor_id``, following the ``inputs``
+    its record names (by their recorded paths, up to ``depth`` generations): True, False, or None
+    when an input on the way is no longer where it was (unknown)."""
+    unknown = False
+    for reference in store.record.get("inputs") or []:
+        if reference.get("id") == ancestor_id:
+            return True
+        if depth <= 1:
+            unknown = True
+            continue
+        try:
+            parent = open_store(reference.get("path", ""))
+        except NlosError:
+            unknown = True
+            continue
+        if parent.id != reference.get("id"):
+            unknown = True  # the path now holds another store
+            continue
+        found = derived_from(parent, ancestor_id, depth - 1)
+        if found:
+            return True
+        unknown |= found is None
+    return None if unknown else False
+
+
 def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float | None = None,
              against: str | Path | None = None, relative: float | None = None) -> dict:
     """Metrics of a volume store against the ``truth/`` group of a capture or transient store
@@ -209,6 +235,7 @@ def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float |
         metrics |= agreement(volume_store.array("volume"), reference.array("volume"), grid, truth["depth_m"],
                              threshold, relative)
     metrics["scene"] = truth_store.settings.get("scene")
+    metrics["truth_is_the_input"] = derived_from(volume_store, truth_store.id)
     metrics["seconds_solve"] = volume_store.metadata.get("seconds_solve")
     metrics["seconds_model"] = volume_store.metadata.get("seconds_model")
     return metrics

@@ -358,6 +358,26 @@ def test_a_constant_background_is_measured_and_subtracted(stores, tmp_path):
     _depth_maps_agree(clean, problem, settings)
 
 
+def test_evaluate_warns_when_the_truth_is_not_the_volumes_input(stores, tmp_path):
+    """Scoring a volume against the truth of another scene on the same rig warned of nothing; now
+    evaluate follows the volume's recorded inputs (through a pre-factored transient to its
+    capture, for instance) and warns when the truth is not among them."""
+    from nlospipe.stages.evaluate import evaluate
+
+    folder, paths = stores
+    volume = tmp_path / "v.zarr"
+    assert run("reconstruct", paths["transient"], "-o", volume, "--max-iter", "3", "--irl1-rounds", "1")[0] == 0
+    assert evaluate(volume, paths["transient"])["truth_is_the_input"] is True
+    assert evaluate(volume, paths["tilted"])["truth_is_the_input"] is False
+    code, out = run("evaluate", volume, "--truth", paths["tilted"])
+    assert code == 0 and "was not reconstructed from" in out
+    assert "was not reconstructed from" not in run("evaluate", volume, "--truth", paths["transient"])[1]
+    prefactored, joint = tmp_path / "t.zarr", tmp_path / "vp.zarr"
+    assert run("prefactor", paths["capture"], "--calibration", paths["calib"], "-o", prefactored)[0] == 0
+    assert run("reconstruct", prefactored, "-o", joint, "--max-iter", "3", "--irl1-rounds", "1")[0] == 0
+    assert evaluate(joint, paths["capture"])["truth_is_the_input"] is True  # two generations back
+
+
 def test_bad_options_are_named(stores):
     folder, paths = stores
     for args, words in ((("--kernel", "cubic"), "--kernel"), (("--operator", "dense"), "--operator"),
