@@ -183,6 +183,15 @@ class RigSettings:
     ambient: AmbientSettings = field_spec(AmbientSettings())
     description: str = field_spec("")
 
+    def __post_init__(self):
+        normal = np.asarray(self.wall.normal, float) / np.linalg.norm(self.wall.normal)
+        corners = np.array([[x, y, z] for x in (self.volume.min_corner[0], self.volume.max_corner[0])
+                            for y in (self.volume.min_corner[1], self.volume.max_corner[1])
+                            for z in (self.volume.min_corner[2], self.volume.max_corner[2])], float)
+        if float(((corners - np.asarray(self.wall.origin, float)) @ normal).max()) <= 0:
+            raise ValueError("volume: the hidden-volume box lies behind the wall; it must be in front of it, on the "
+                             "side the wall's normal points to (z > 0 for the wall z = 0 with normal +z)")
+
 
 @dataclass(frozen=True)
 class Rig:

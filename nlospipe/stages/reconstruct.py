@@ -817,8 +817,9 @@ def reconstruct(input_path: str | Path, output: str | Path, calibration_path: st
                   f"{convergence['relative_residual']:.3f}")
     if convergence["relative_residual"] > POOR_FIT_RESIDUAL:
         progress.note(f"warning: the volume explains only {100 * (1 - convergence['relative_residual'] ** 2):.1f} % of "
-                      f"the data's energy (relative residual {convergence['relative_residual']:.3f}); what it detects "
-                      f"may be noise. Check that the box and the time axis fit the data")
+                      f"the data's energy (relative residual {convergence['relative_residual']:.3f}), so what it "
+                      f"detects may be noise: either the data are mostly noise (a PMD capture of few frames: "
+                      f"more frames or more light help), or the box and the time axis do not fit them")
     with create_store(output, "volume", rig=problem.rig.to_dict(),
                       settings={"model": asdict(settings), "solver": asdict(solver), "nnls": asdict(nnls)},
                       inputs=problem.inputs, metadata=metadata, overwrite=overwrite) as out:

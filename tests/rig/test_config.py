@@ -194,6 +194,8 @@ def test_choice_outside_the_allowed_strings_is_named(tmp_path):
      "pmd: frequency_stop_mhz - frequency_start_mhz must be a whole number of frequency_step_mhz"),
     ((("up = [0.0, 1.0, 0.0]", "up = [0.0, 0.0, 0.0]"),), "camera: up must not be the zero vector"),
     ((("look_at = [0.0, 0.0, 0.0]", "look_at = [1.0, 0.0, 2.0]"),), "camera: look_at must differ from position"),
+    ((("min_corner = [-0.9, -0.4, 1.5]", "min_corner = [-0.9, -0.4, -2.5]"),
+      ("max_corner = [-0.1, 0.4, 2.5]", "max_corner = [-0.1, 0.4, -1.5]")), "the hidden-volume box lies behind the wall"),
 ])
 def test_cross_field_checks_name_their_table(tmp_path, edits, words):
     assert words in load_error(edited_rig(tmp_path, *edits))
