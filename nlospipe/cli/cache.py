@@ -12,8 +12,8 @@ from nlospipe.cli.common import user_errors
 app = typer.Typer(help="Show and prune the operator cache (cached sparse P matrices, 0.1-2 GB each).",
                   no_args_is_help=True)
 
-DIRS_HELP = ("cache folders (default: $NLOSPIPE_CACHE, ~/.cache/nlospipe/operators and every operators/ folder "
-             "under ./run)")
+DIRS_HELP = ("cache folders (default: $NLOSPIPE_CACHE, ~/.cache/nlospipe/operators, ./operators and every "
+             "operators/ folder under ./run)")
 
 
 def _dirs(folders: Optional[list[Path]]) -> list[Path]:
@@ -48,7 +48,10 @@ def list_cache(folders: Optional[list[Path]] = typer.Argument(None, help=DIRS_HE
     dirs = _dirs(folders)
     entries = list_entries(dirs)
     if not entries:
-        console.print(f"no cached operators in {', '.join(map(str, dirs)) or 'any default folder'}")
+        from nlospipe.stages.operator_cache import default_dirs_text
+
+        searched = ", ".join(map(str, dirs)) if folders else default_dirs_text()
+        console.print(f"no cached operators in {searched}")
         return
     table = Table(title="operator cache")
     for column in ("path", "kind", "MB", "age", "detail"):

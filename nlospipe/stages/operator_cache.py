@@ -83,15 +83,23 @@ def _folder_bytes(path: Path) -> int:
 
 def default_dirs() -> list[Path]:
     """What ``cache list`` looks at without arguments: ``$NLOSPIPE_CACHE``, the user cache folder,
-    and every ``operators/`` folder under the current directory's ``run/``."""
+    the current directory's ``operators/`` (beside inputs read from here) and every ``operators/``
+    folder under its ``run/``."""
     dirs = []
     if os.environ.get(CACHE_ENV):
         dirs.append(Path(os.environ[CACHE_ENV]).expanduser())
     dirs.append(user_cache_dir())
+    dirs.append(Path("operators"))
     run = Path("run")
     if run.is_dir():
         dirs.extend(sorted(p for p in run.rglob("operators") if p.is_dir()))
     return [d for d in dirs if d.is_dir()]
+
+
+def default_dirs_text() -> str:
+    """The folders :func:`default_dirs` searches, in words (for messages)."""
+    return (f"${CACHE_ENV}, {user_cache_dir()}, ./operators and every operators/ folder under ./run "
+            f"(pass the folders to search others)")
 
 
 def list_entries(dirs: list[Path]) -> list[CacheEntry]:

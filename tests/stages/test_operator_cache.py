@@ -87,3 +87,17 @@ def test_reconstruct_uses_cache_dir_and_cache_list_and_clean_see_it(no_env, tmp_
     result = invoke("cache", "clean", cache, "--all")
     assert result.exit_code == 0 and not cached[0].exists()
     assert invoke("cache", "list", tmp_path / "nowhere").exit_code == 1
+
+
+def test_cache_list_looks_in_the_operators_folder_here(tmp_path, monkeypatch):
+    """reconstruct caches P in operators/ beside its input; cache list, run where the input is,
+    found nothing there (a walkthrough found it), and its message now names where it looked."""
+    from nlospipe.stages.operator_cache import default_dirs
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("NLOSPIPE_CACHE", raising=False)
+    assert Path("operators") not in default_dirs()
+    (tmp_path / "operators").mkdir()
+    assert Path("operators") in default_dirs()
+    result = invoke("cache", "list")
+    assert result.exit_code == 0 and "./operators" in " ".join(result.output.split())
