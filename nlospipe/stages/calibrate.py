@@ -130,7 +130,8 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
 
     Returns a summary dict (condition number, rejected rows, geometry errors, output path).
     """
-    output = check_output_path(output, overwrite, [p for p in (input_path, geometry_path) if p is not None])
+    output = check_output_path(output, overwrite, [p for p in (input_path, geometry_path) if p is not None],
+                               "calibration")
     t0 = time.perf_counter()
     source = open_store(input_path, "calibration_capture")
     check_same_rig(source.rig, rig.to_dict(), f"the calibration capture {str(input_path)!r}", "the --rig file")

@@ -45,7 +45,7 @@ from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import volume_grid, wall_map
 from nlospipe.stores.inplace import Planned, create_in_place, reopen_in_place, take_lock
 from nlospipe.stores.schema import ArraySpec
-from nlospipe.stores.store import jsonable, now_utc, open_store, swap_into_place
+from nlospipe.stores.store import check_output_path, jsonable, now_utc, open_store, swap_into_place
 
 SERIAL_OVERHEAD_S = 0.01
 """Estimated time per burst for the serial commands and the USB control requests (hardware estimate)."""
@@ -688,6 +688,8 @@ def preflight(rig: Rig, settings: CaptureSettings, output: str | Path, *, resume
         hint = "continue it with --resume or replace it with --overwrite" if state == "partial" else \
             "pass --overwrite to replace it"
         raise OutputExistsError(f"output {str(output)!r} already exists ({state}); {hint}")
+    if overwrite and not resume and state != "absent":
+        check_output_path(output, overwrite, kind=kind)  # not a store of another kind, nor a foreign folder
     if resume and state != "absent":
         resumed = target if target != output else output
         previous = open_store(resumed, kind, allow_partial=True)

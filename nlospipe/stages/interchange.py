@@ -435,7 +435,7 @@ def import_tal(path: str | Path, output: str | Path, volume, voxel_size_m: float
         Bin width of the store's axis, ns; default the file's ``delta_t / c``; not finer.
     """
     path = Path(path)
-    output = check_output_path(output, overwrite, [path])
+    output = check_output_path(output, overwrite, [path], "transient")
     volume = _check_volume(volume, voxel_size_m)
     capture = read_tal(path)
     native_ns = capture.delta_t_m / C_LIGHT_M_PER_NS

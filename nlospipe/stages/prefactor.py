@@ -265,7 +265,8 @@ def _heide2013_with_probes(data: PrefactorInput, h: np.ndarray, sd: np.ndarray |
 def prefactor(input_path: str | Path, output: str | Path, calibration_path: str | Path | None,
               settings: PrefactorSettings = PrefactorSettings(), overwrite: bool = False, progress=QUIET) -> dict:
     """Recover the transient of every valid pixel and write a ``transient`` store; returns a summary."""
-    output = check_output_path(output, overwrite, [p for p in (input_path, calibration_path) if p is not None])
+    output = check_output_path(output, overwrite, [p for p in (input_path, calibration_path) if p is not None],
+                               "transient")
     if calibration_path is None:
         raise NlosError("prefactor needs --calibration CALIB.zarr (from 'nlospipe calibrate' or "
                         "'nlospipe simulate correlation')")

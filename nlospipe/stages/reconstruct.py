@@ -779,7 +779,8 @@ def reconstruct(input_path: str | Path, output: str | Path, calibration_path: st
     """Reconstruct a volume store from a transient store, or a capture plus a calibration store
     (after the coarse stage of :func:`coarse_to_fine` when ``settings.coarse_factor`` asks for one),
     with the solver :func:`choose_solver` picks (``solver`` settings for ADMM, ``nnls`` for NNLS)."""
-    output = check_output_path(output, overwrite, [p for p in (input_path, calibration_path) if p is not None])
+    output = check_output_path(output, overwrite, [p for p in (input_path, calibration_path) if p is not None],
+                               "volume")
     coarse = coarse_to_fine(input_path, calibration_path, settings, solver, progress)
     t0 = time.perf_counter()
     # coarse-to-fine refines cubic voxels (its fine grid is the cubic one)

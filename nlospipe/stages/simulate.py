@@ -67,7 +67,7 @@ def _put_measurements(out, capture, rig: Rig) -> None:
 def write_capture(rig: Rig, settings: SceneSettings, output: str | Path, overwrite: bool = False,
                   progress=QUIET) -> Path:
     """Simulate a noisy PMD capture of a scene and write it, with ground truth, as a ``capture`` store."""
-    output = check_output_path(output, overwrite)
+    output = check_output_path(output, overwrite, kind="capture")
     rendered = _render(rig, settings, progress)
     n_freq = len(rig.settings.pmd.frequencies_mhz)
     with progress.task(f"reading out {settings.frames} frames", total=n_freq) as advance:
@@ -104,7 +104,7 @@ def write_capture_from_transient(sensor_rig: Rig, transient_path: str | Path, fr
 
     if frames < 1:
         raise SettingsError("--frames must be at least 1")
-    output = check_output_path(output, overwrite, [transient_path])
+    output = check_output_path(output, overwrite, [transient_path], kind="capture")
     source = open_store(transient_path, "transient")
     if not source.rig:
         raise NlosError(f"transient store {str(source.path)!r} records no rig, so its geometry is unknown")
@@ -159,7 +159,7 @@ def write_capture_from_transient(sensor_rig: Rig, transient_path: str | Path, fr
 def write_calibration_capture(rig: Rig, frames: int, seed: int, output: str | Path, ambient: bool = True,
                               overwrite: bool = False, progress=QUIET) -> Path:
     """Simulate the calibration delay sweep and write a ``calibration_capture`` store."""
-    output = check_output_path(output, overwrite)
+    output = check_output_path(output, overwrite, kind="calibration_capture")
     with progress.task(f"delay sweep, {frames} frames", total=rig.settings.pmd.time_bins) as advance:
         cal = rig_sim.simulate_calibration(rig, frames, seed, ambient, progress=advance)
     metadata = _rig_metadata(rig) | {
@@ -192,7 +192,7 @@ def write_true_transient(rig: Rig, settings: SceneSettings, output: str | Path, 
     the record's settings are ``scene``, ``seed`` and ``samples_per_voxel``, and its metadata says
     ``method: "exact"`` (what ``reconstruct`` reads to tell it from a pre-factored transient).
     """
-    output = check_output_path(output, overwrite)
+    output = check_output_path(output, overwrite, kind="transient")
     rendered = _render(rig, settings, progress, with_measurements=False)
     metadata = _rig_metadata(rig) | {"source": "simulator (exact, noise-free)", "method": "exact"}
     recorded = {"scene": settings.scene, "seed": settings.seed, "samples_per_voxel": settings.samples_per_voxel}
@@ -209,7 +209,7 @@ def write_true_transient(rig: Rig, settings: SceneSettings, output: str | Path, 
 
 def write_true_calibration(rig: Rig, output: str | Path, overwrite: bool = False) -> Path:
     """Write the simulator's exact binned correlation matrix as a ``calibration`` store."""
-    output = check_output_path(output, overwrite)
+    output = check_output_path(output, overwrite, kind="calibration")
     pmd = rig.settings.pmd
     metadata = _rig_metadata(rig) | {"source": "simulator (exact)", "model": pmd.correlation}
     with create_store(output, "calibration", rig=rig.to_dict(), settings={"model": pmd.correlation},

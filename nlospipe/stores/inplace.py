@@ -191,7 +191,7 @@ def create_in_place(path: str | Path, kind: str, *, rig: dict | None, settings: 
 
     if kind not in KINDS:
         raise ValueError(f"unknown store kind {kind!r}; known: {sorted(KINDS)}")
-    path = check_output_path(path, overwrite, inputs)
+    path = check_output_path(path, overwrite, inputs, kind)
     specs = dict(extra_specs or {}) | {DONE: done_spec(progress_axis)}
     missing = sorted(set(KINDS[kind]) - set(planned) - set(static))
     if missing:

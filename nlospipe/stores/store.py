@@ -111,14 +111,19 @@ def folder_writable(folder: str | Path) -> bool:
     return True
 
 
-def holds_store_record(path: str | Path) -> bool:
-    """Whether the folder ``path`` is an nlospipe store: its ``zarr.json`` carries our record
-    (complete or not, so that an interrupted store can be replaced)."""
+def _read_record(path: str | Path) -> dict | None:
+    """The record in the folder ``path``'s ``zarr.json`` (complete or not), None when there is none."""
     try:
         record = json.loads((Path(path) / "zarr.json").read_text())["attributes"][RECORD_KEY]
     except (OSError, ValueError, KeyError, TypeError):
-        return False
-    return isinstance(record, dict)
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def holds_store_record(path: str | Path) -> bool:
+    """Whether the folder ``path`` is an nlospipe store: its ``zarr.json`` carries our record
+    (complete or not, so that an interrupted store can be replaced)."""
+    return _read_record(path) is not None
 
 
 def _same_path(a: Path, b: Path) -> bool:
@@ -128,11 +133,13 @@ def _same_path(a: Path, b: Path) -> bool:
         return False
 
 
-def check_output_path(path: str | Path, overwrite: bool, inputs=()) -> Path:
+def check_output_path(path: str | Path, overwrite: bool, inputs=(), kind: str | None = None) -> Path:
     """Fail early, before any work: when ``path`` is one of the ``inputs`` (stores or paths; writing
     it would destroy the input), when it exists and ``overwrite`` is false, when ``overwrite``
     would replace something other than a store (a file, or a folder that is neither empty nor an
-    nlospipe store: its contents would be deleted), or when its folder cannot be written."""
+    nlospipe store: its contents would be deleted) or, given the ``kind`` the command writes, a
+    store of another kind (a capture taken for a volume's old path: hours of measurement lost to a
+    typo), or when its folder cannot be written."""
     path = Path(path)
     for source in inputs:
         source_path = Path(getattr(source, "path", source))
@@ -146,6 +153,11 @@ def check_output_path(path: str | Path, overwrite: bool, inputs=()) -> Path:
     if path.exists() and any(path.iterdir()) and not holds_store_record(path):
         raise StoreError(f"output {str(path)!r} is a folder that is not an nlospipe store; --overwrite would delete "
                          f"what it holds, so it is refused. Remove the folder yourself or choose another -o")
+    existing = _read_record(path) if kind is not None and path.is_dir() else None
+    if existing is not None and existing.get("kind") not in (None, kind):
+        raise StoreError(f"output {str(path)!r} holds a {existing.get('kind')} store, and this command writes a "
+                         f"{kind} store; --overwrite replaces a store of the same kind only. Remove it yourself "
+                         f"if it is no longer needed, or choose another -o")
     if not folder_writable(path.parent):
         raise StoreError(f"cannot write the output {str(path)!r}: its folder {str(path.parent)!r} cannot be written "
                          f"(read-only, or a file is in the way); choose another -o")
@@ -274,7 +286,7 @@ def create_store(path: str | Path, kind: str, *, rig: dict | None, settings: dic
     """
     if kind not in KINDS:
         raise ValueError(f"unknown store kind {kind!r}; known: {sorted(KINDS)}")
-    path = check_output_path(path, overwrite, inputs)
+    path = check_output_path(path, overwrite, inputs, kind)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
     tmp = path.with_name(f"{path.name}.tmp-{uuid.uuid4().hex[:12]}")

@@ -401,6 +401,20 @@ def test_resume_refuses_other_settings_and_is_a_no_op_when_complete(rigs, tmp_pa
                                                  samples_per_voxel=4), tmp_path / "c.zarr", resume=True)
 
 
+def test_overwrite_refuses_a_store_of_another_kind_before_a_device_is_touched(rigs, tmp_path):
+    """A calibration sweep aimed, with --overwrite, at the path of a scene capture does not replace
+    the capture: refused in the preflight, no device opened, the capture unchanged."""
+    from nlospipe.errors import StoreError
+
+    rig = rigs["tiny"]
+    run(rig, tmp_path / "c.zarr", frames=2)
+    old = open_store(tmp_path / "c.zarr").record
+    with pytest.raises(StoreError, match="holds a capture store, and this command writes a calibration_capture"):
+        run(rig, tmp_path / "c.zarr", frames=2, overwrite=True, calibration=True)
+    assert open_store(tmp_path / "c.zarr", verify=True).record == old
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.zarr"]
+
+
 def test_emulated_patch_unwraps_phase_word_delays(rigs):
     from nlospipe.devices.emulators.sources import CalibrationSource
     from nlospipe.devices.modulation import phase_word, phase_word_delay_ns

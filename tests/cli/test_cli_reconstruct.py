@@ -203,6 +203,12 @@ def test_outputs_that_would_destroy_data_are_refused(stores, tmp_path):
     code, out = run("reconstruct", paths["transient"], "-o", mine, "--overwrite", "--max-iter", "3")
     assert code == 1 and "not an nlospipe store" in out
     assert (mine / "notes.txt").read_text() == "precious"
+    capture = open_store(paths["capture"]).record  # --overwrite onto another kind of store: a typo in -o
+    code, out = run("reconstruct", paths["transient"], "-o", paths["capture"], "--overwrite", "--max-iter", "3")
+    assert code == 1 and "holds a capture store, and this command writes a volume store" in out
+    code, out = run("simulate", "transient", "--rig", SMALL, "--scene", "letters", "-o", paths["capture"], "--overwrite")
+    assert code == 1 and "holds a capture store, and this command writes a transient store" in out
+    assert open_store(paths["capture"], verify=True).record == capture
     volume = tmp_path / "volume.zarr"
     assert run("reconstruct", paths["transient"], "-o", volume, "--max-iter", "3", "--irl1-rounds", "1")[0] == 0
     code, out = run("render", volume, "-o", paths["transient"], "--overwrite")

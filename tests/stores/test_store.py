@@ -306,6 +306,29 @@ def test_overwrite_refuses_a_folder_that_is_not_a_store(tmp_path):
     assert check_output_path(store, overwrite=True) == store  # a store of ours is replaced as before
 
 
+def test_overwrite_refuses_a_store_of_another_kind(tmp_path):
+    """A capture at a path a volume used to have (a typo in -o) is not replaced by --overwrite:
+    refused before any work, naming both kinds, and the capture is untouched. A store of the
+    same kind, and a partial one, are replaced as before."""
+    path = tmp_path / "capture.zarr"
+    write(path, "capture")
+    old = open_store(path).record
+    with pytest.raises(StoreError, match="holds a capture store, and this command writes a volume store"):
+        check_output_path(path, overwrite=True, kind="volume")
+    entered = False
+    with pytest.raises(StoreError, match="replaces a store of the same kind only"):
+        with create_store(path, "volume", rig=None, settings={}, overwrite=True):
+            entered = True
+    assert not entered
+    assert open_store(path, verify=True).record == old
+    assert check_output_path(path, overwrite=True, kind="capture") == path
+    assert check_output_path(path, overwrite=True) == path  # no kind given: the caller checks it later
+    write(path, "capture", overwrite=True)
+    edit_record(path, complete=False)
+    with pytest.raises(StoreError, match="holds a capture store"):
+        check_output_path(path, overwrite=True, kind="transient")
+
+
 def test_the_input_cannot_be_the_output(tmp_path, monkeypatch):
     """Writing onto a command's own input would destroy it: refused before anything is done, with
     or without --overwrite, whether the input is given as a store or a path, relative, through a
