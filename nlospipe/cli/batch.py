@@ -11,6 +11,34 @@ import typer
 from nlospipe.cli.common import user_errors
 
 
+def check_stage_arguments(tasks) -> None:
+    """Parse every step's command line as its stage's command would, before anything runs: an
+    unknown setting name or a value of the wrong type in ``[settings.STAGE]`` is refused now, not
+    when the stage is reached after hours of earlier ones. (Ranges and combinations are checked
+    by the stage itself when it runs.)"""
+    from typer.main import get_command
+
+    from nlospipe.cli import app
+    from nlospipe.errors import SettingsError
+
+    commands = get_command(app).commands
+    checked = set()
+    for task in tasks:
+        for step in task.steps:
+            stage, *args = step.args
+            flags = tuple(a for a in args if a.startswith("--"))
+            if (stage, flags) in checked:  # the captures of a manifest share their settings
+                continue
+            checked.add((stage, flags))
+            try:
+                commands[stage].make_context(stage, list(args))
+            except typer.TyperException as exc:  # typer's own click: its usage errors derive from this
+                message = exc.format_message() if hasattr(exc, "format_message") else str(exc)
+                raise SettingsError(f"manifest [settings.{stage}]: {message} (capture {task.name!r}; "
+                                    f"a setting is the stage's option without the leading '--', with '_' for "
+                                    f"'-': max_iter = 30; see 'nlospipe {stage} --help')") from None
+
+
 @user_errors
 def batch(
     manifest: Path = typer.Argument(..., help="manifest (TOML): captures, stages and their settings (docs/batch.md)"),
@@ -32,6 +60,7 @@ def batch(
     from nlospipe.stages.batch import load_manifest, run_batch
 
     tasks, plan = load_manifest(manifest)
+    check_stage_arguments(tasks)
     console.print(f"batch: {len(tasks)} captures x stages {', '.join(plan['stages'])}; outputs in "
                   f"{plan['output_dir']}, operator cache {plan['cache_dir']}")
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),

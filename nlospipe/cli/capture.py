@@ -29,8 +29,9 @@ def capture(
     dark_frames: Optional[int] = typer.Option(None, "--dark-frames",
                                               help="laser-off frames per frequency (default 0; calibration: --frames)"),
     duty_cycle: Optional[float] = typer.Option(None, "--duty-cycle",
-                                               help="laser duty cycle to pace frames for (default: 99 % of the "
-                                                    "unit's 4 % limit)"),
+                                               help="laser duty cycle to pace frames for, a fraction: 0.03 is 3 % "
+                                                    "(default: 0.99 x the modulation unit's limit, 0.04 for the "
+                                                    "paper's unit)"),
     outlier_sigma: float = typer.Option(6.0, "--outlier-sigma", help="reject frames this many standard errors "
                                                                       "from the median frame (0: keep all)"),
     seed: int = typer.Option(0, "--seed", help="sim: noise seed of the emulated camera and the scene sampling"),

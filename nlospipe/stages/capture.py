@@ -146,7 +146,8 @@ class CaptureSettings:
         if self.device not in ("sim", "usb"):
             raise SettingsError(f"device must be 'sim' or 'usb', got {self.device!r}")
         if self.duty_cycle is not None and not 0.0 < self.duty_cycle < 1.0:
-            raise SettingsError(f"duty_cycle must lie in (0, 1), got {self.duty_cycle}")
+            raise SettingsError(f"the duty cycle (--duty-cycle) is a fraction in (0, 1), got {self.duty_cycle:g}: "
+                                f"0.03 is 3 %")
         if self.calibration and len(self.shutters_us) > 1:
             raise SettingsError("an HDR shutter list is for scene captures; a calibration uses one shutter")
         if len(set(self.shutters_us)) != len(self.shutters_us):

@@ -106,6 +106,8 @@ def test_usb_path_runs_the_same_driver_against_the_emulated_backend(tmp_path, ri
     (("--device", "sim", "--shutter-us", "5000"), "shutter 5000 us is outside"),
     (("--device", "sim", "--frames", "0"), "frames must be at least 1"),
     (("--device", "sim", "--resume", "--overwrite"), "not both"),
+    (("--device", "sim", "--duty-cycle", "4"), "the duty cycle (--duty-cycle) is a fraction in (0, 1), got 4"),
+    (("--device", "sim", "--duty-cycle", "0.05"), "duty cycle 5 % is not below the 4 % limit"),
 ])
 def test_bad_options(tmp_path, args, message):
     result = invoke("capture", "--rig", SMALL, "-o", tmp_path / "c.zarr", *args)

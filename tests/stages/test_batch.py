@@ -94,3 +94,20 @@ def test_manifest_mistakes_are_refused_with_their_key(folder):
         path.write_text(text)
         with pytest.raises(SettingsError, match=message.replace("[", r"\[")):
             load_manifest(path)
+
+
+def test_a_setting_the_stage_does_not_take_is_refused_before_any_stage_runs(folder):
+    """A typo in a later stage's settings, or a value of the wrong type, stops the batch before
+    the earlier stages run (they would take the time, then the late stage would fail), naming
+    the section and the option; nothing is written."""
+    for section, message in (("[settings.evaluate]\nrelativ = 0.3", "[settings.evaluate]: No such option: --relativ"),
+                             ("[settings.render]\nthreshold = 'high'", "[settings.render]: Invalid value for '--threshold'"),
+                             ("[settings.prefactor]\nmethod = 'tikhonov'\nlambda = 2",
+                              "[settings.prefactor]: No such option: --lambda")):
+        path = folder / "late-typo.toml"
+        path.write_text(f'output_dir = "late"\nstages = ["prefactor", "reconstruct", "render", "evaluate"]\n'
+                        f'calibration = "cal.zarr"\n{section}\n[[captures]]\ninput = "letters.zarr"\n')
+        result = invoke("batch", path, "--workers", "1")
+        assert result.exit_code == 1, result.output
+        assert message in " ".join(result.output.split()), result.output
+        assert not (folder / "late").exists()
