@@ -55,14 +55,15 @@ def with_flag_names(message: str, flags: dict[str, str]) -> str:
 
 def load_rig_option(path: Path):
     """A rig file (TOML), or a store folder whose recorded rig is meant (e.g. a capture made with
-    ``simulate capture --from-transient``, whose rig exists only in the store)."""
+    ``simulate capture --from-transient``, whose rig exists only in the store, or a partial capture
+    to resume after its rig file changed or moved)."""
     from nlospipe.rig.config import load_rig, rig_from_dict
 
     if Path(path).is_dir():
         from nlospipe.errors import NlosError
         from nlospipe.stores.store import open_store
 
-        store = open_store(path)
+        store = open_store(path, allow_partial=True)  # a partial capture's rig was recorded when it began
         if not store.rig:
             raise NlosError(f"store {str(path)!r} records no rig to use as --rig")
         return rig_from_dict(store.rig)

@@ -27,6 +27,7 @@ import numpy as np
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.grid import C_LIGHT_M_PER_NS
 from nlospipe.progress import QUIET
+from nlospipe.rig.compare import check_same_rig
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import wall_map
 from nlospipe.stores.schema import OPTIONAL_ARRAYS
@@ -36,7 +37,6 @@ from nlospipe.transport import correlation_fit as cf
 DEFAULT_PATCH_PX = 8
 """Side of the default calibration patch at the image centre (the simulator's)."""
 
-RIG_SECTIONS = ("camera", "laser", "wall", "pmd", "sensor")
 """Rig sections a calibration capture and the ``--rig`` file must agree on."""
 
 
@@ -64,15 +64,6 @@ class CalibrateSettings:
             raise SettingsError("time_offset_ns must be finite")
         if self.ambient_dn is not None and not (np.isfinite(self.ambient_dn) and self.ambient_dn >= 0):
             raise SettingsError(f"ambient_dn must be finite and >= 0, got {self.ambient_dn}")
-
-
-def check_same_rig(rig_a: dict | None, rig_b: dict | None, label_a: str, label_b: str,
-                   sections=RIG_SECTIONS) -> None:
-    """Raise :class:`NlosError` naming the first rig section in which two rig records differ."""
-    for section in sections:
-        if (rig_a or {}).get(section) != (rig_b or {}).get(section):
-            raise NlosError(f"mismatched rig: the [{section}] settings of {label_a} and {label_b} differ; "
-                            f"calibrate and capture on the same rig")
 
 
 def patch_pixels(rig: Rig, metadata: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -134,7 +125,8 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
                                "calibration")
     t0 = time.perf_counter()
     source = open_store(input_path, "calibration_capture")
-    check_same_rig(source.rig, rig.to_dict(), f"the calibration capture {str(input_path)!r}", "the --rig file")
+    check_same_rig(source.rig, rig.to_dict(), f"the calibration capture {str(input_path)!r}", "the --rig file",
+                   "pass the rig file the sweep was captured with, or the sweep itself as --rig")
     pmd = rig.settings.pmd
     freqs, phases = source.array("frequencies_mhz"), source.array("phases_deg")
     if freqs.shape != pmd.frequencies_mhz.shape or not np.allclose(freqs, pmd.frequencies_mhz):

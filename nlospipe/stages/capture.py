@@ -40,6 +40,7 @@ from nlospipe.devices.modulation import (check_frequency, check_shutter, frame_p
                                          phase_word_delay_ns)
 from nlospipe.errors import OutputExistsError, SettingsError, StoreError
 from nlospipe.progress import QUIET
+from nlospipe.rig.compare import DATA_SECTIONS, rig_differences
 from nlospipe.rig.calibration_patch import calibration_patch, sweep_delays_ns
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import volume_grid, wall_map
@@ -696,8 +697,10 @@ def preflight(rig: Rig, settings: CaptureSettings, output: str | Path, *, resume
         previous = open_store(resumed, kind, allow_partial=True)
         label = f"the {'partial ' if state == 'partial' else ''}store {str(resumed)!r}"
         _compare_settings(previous.settings, _settings_record(settings), label)
-        if previous.rig != jsonable(rig.to_dict()):
-            raise SettingsError(f"--resume: {label} was captured with a different rig; pass the same --rig file")
+        changed = rig_differences(previous.rig, jsonable(rig.to_dict()), DATA_SECTIONS)
+        if changed:
+            raise SettingsError(f"--resume: {label} was captured with a different rig ({'; '.join(changed[:3])}); "
+                                f"pass the rig file it was captured with, or the store itself as --rig")
     return state
 
 

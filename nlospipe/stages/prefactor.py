@@ -28,9 +28,9 @@ import numpy as np
 
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.progress import QUIET
+from nlospipe.rig.compare import check_same_rig
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings
-from nlospipe.stages.calibrate import check_same_rig
 from nlospipe.stages.model import capture_wall_map, signal_warning
 from nlospipe.stores.schema import OPTIONAL_ARRAYS, TRUTH_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store, open_store

@@ -19,6 +19,7 @@ import numpy as np
 from nlospipe.errors import NlosError, SettingsError, StoreError
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.progress import QUIET
+from nlospipe.rig.compare import check_same_rig
 from nlospipe.rig.config import Rig, rig_from_dict
 from nlospipe.rig.geometry import MAX_DEPTH_SUBSTEPS, auto_depth_substeps, laser_spot_normal, volume_grid
 from nlospipe.solvers.admm import ADMMSettings, solve_irl1
@@ -330,10 +331,7 @@ def _check_same_rig(a: Store, b: Store) -> None:
     settings (the sensor's gain and integration time scale ``C``; a calibration of another sensor
     setting gives the volume the wrong albedo, as a walkthrough measured: a 14-bit sensor read
     through a 12-bit calibration scored an albedo scale of 2.04 against 5.39)."""
-    for section in ("camera", "laser", "wall", "pmd", "sensor"):  # calibrate's RIG_SECTIONS
-        if (a.rig or {}).get(section) != (b.rig or {}).get(section):
-            raise NlosError(f"mismatched rig: the [{section}] settings of {str(a.path)!r} and {str(b.path)!r} differ; "
-                            f"calibrate on the rig the capture was taken with")
+    check_same_rig(a.rig, b.rig, repr(str(a.path)), repr(str(b.path)), "calibrate on the rig the capture was taken with")
 
 
 def load_problem(input_path: str | Path, calibration_path: str | Path | None, settings: ReconstructSettings,

@@ -46,6 +46,29 @@ def test_fault_then_info_partial_then_resume(tmp_path, rig_files):
     assert "complete" in invoke("info", out).text
 
 
+def test_resume_after_the_rig_file_changed(tmp_path, rig_files):
+    """A partial capture resumes when only the rig's description changed, is refused with the
+    differing key named when a setting that shapes the data changed, and resumes with the store
+    itself as --rig (its rig was recorded when it began)."""
+    original = rig_files["tiny"].read_text()
+    assert original.count("optical_power_w = 50.0") == 1
+    out = tmp_path / "capture.zarr"
+    args = ("capture", "--device", "sim", "--frames", "2", "-o", out)
+    assert invoke(*args, "--rig", rig_files["tiny"], "--sim-fault", "usb-disconnect@3x*").exit_code == 1
+    (tmp_path / "described.toml").write_text(
+        "\n".join(line if not line.startswith("description") else 'description = "the bench after lunch"'
+                  for line in original.splitlines()))
+    moved = invoke(*args, "--rig", tmp_path / "described.toml", "--resume", "--sim-fault", "usb-disconnect@2x*")
+    assert "different rig" not in moved.text and "capturing: started" in moved.text, moved.output
+    (tmp_path / "brighter.toml").write_text(original.replace("optical_power_w = 50.0", "optical_power_w = 60.0"))
+    changed = invoke(*args, "--rig", tmp_path / "brighter.toml", "--resume")
+    assert changed.exit_code == 1
+    assert "captured with a different rig ([laser] optical_power_w: 50.0 against 60.0)" in changed.text
+    resumed = invoke(*args, "--rig", out, "--resume")
+    assert resumed.exit_code == 0, resumed.output
+    assert open_store(out, "capture", verify=True).record["complete"]
+
+
 def test_contract_calibration(tmp_path, rig_files):
     out = tmp_path / "calib-capture.zarr"
     result = invoke("capture", "--calibration", "--device", "sim", "--rig", rig_files["tiny"], "--frames", "3",

@@ -111,3 +111,22 @@ def test_clear_errors_for_bad_input(run, tmp_path):
     invoke("simulate", "correlation", "--rig", PAPER, "-o", tmp_path / "paper.zarr")
     result = invoke("prefactor", run / "capture.zarr", "--calibration", tmp_path / "paper.zarr", "-o", tmp_path / "t.zarr")
     assert result.exit_code == 1 and "mismatched rig" in result.text
+
+
+def test_calibrate_on_a_workstation_with_a_copy_of_the_rig(run, tmp_path):
+    """The rig file copied to another machine, beside a copy of its correlation file, is the rig the
+    sweep was captured with (its recorded absolute path differs); a copy with another correlation
+    is refused, naming the setting."""
+    import shutil
+
+    for folder in ("rigs", "correlation"):
+        (tmp_path / "same" / folder).mkdir(parents=True)
+    shutil.copy(SMALL, tmp_path / "same" / "rigs" / "small.toml")
+    shutil.copy(RIGS.parent / "correlation" / "pmd_correlation_ubc.npz", tmp_path / "same" / "correlation")
+    result = invoke("calibrate", run / "sweep.zarr", "--rig", tmp_path / "same" / "rigs" / "small.toml",
+                    "-o", tmp_path / "c.zarr")
+    assert result.exit_code == 0, result.output
+    (tmp_path / "same" / "correlation" / "pmd_correlation_ubc.npz").write_bytes(b"another correlation")
+    result = invoke("calibrate", run / "sweep.zarr", "--rig", tmp_path / "same" / "rigs" / "small.toml",
+                    "-o", tmp_path / "c2.zarr")
+    assert result.exit_code == 1 and "differ in [pmd] correlation_file:" in result.text, result.output

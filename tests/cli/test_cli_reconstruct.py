@@ -138,7 +138,7 @@ def test_a_calibration_of_another_rig_is_refused(stores, tmp_path):
     for command in (("reconstruct", capture, "--calibration", paths["calib"], "-o", tmp_path / "v.zarr"),
                     ("prefactor", capture, "--calibration", paths["calib"], "-o", tmp_path / "t.zarr")):
         code, out = run(*command)
-        assert code == 1 and "the [sensor] settings" in out, (command[0], out)
+        assert code == 1 and "differ in [sensor] adc_bits: 14 against 12" in out, (command[0], out)
 
 
 def test_memory_limit_suggests_the_procedural_operator(stores):

@@ -136,7 +136,7 @@ def test_calibrate_without_a_laser_off_reading_uses_the_rig_model(stores, small_
 
 
 def test_calibrate_refuses_another_rig(stores, paper_rig, tmp_path):
-    with pytest.raises(NlosError, match=r"mismatched rig: the \[camera\] settings"):
+    with pytest.raises(NlosError, match=r"mismatched rig: .* differ in \[camera\] "):
         calibrate(stores["sweep"], tmp_path / "c.zarr", paper_rig)
     with pytest.raises(StoreError, match="is a 'capture' store, but a 'calibration_capture' store is needed"):
         calibrate(stores["capture"], tmp_path / "c.zarr", paper_rig)
@@ -216,7 +216,7 @@ def test_prefactor_takes_the_calibrated_wall_geometry(stores, small_rig, tmp_pat
 
 def test_prefactor_input_errors(stores, paper_rig, tmp_path):
     paper_calib = write_true_calibration(paper_rig, tmp_path / "paper.zarr")
-    with pytest.raises(NlosError, match=r"mismatched rig: the \[camera\] settings of the capture"):
+    with pytest.raises(NlosError, match=r"mismatched rig: the capture .* differ in \[camera\] "):
         prefactor(stores["capture"], tmp_path / "t.zarr", paper_calib, PrefactorSettings("tikhonov"))
     with pytest.raises(StoreError, match="is a 'calibration_capture' store, but a 'calibration' store"):
         prefactor(stores["capture"], tmp_path / "t.zarr", stores["sweep"], PrefactorSettings("tikhonov"))
