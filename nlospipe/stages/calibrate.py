@@ -160,8 +160,16 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
         progress.note(f"rejected {len(rejected)} of {len(row_names)} calibration rows, filled from the harmonic fit "
                       f"interpolated over frequency: {listed}{more}")
     uncovered = int((~estimate.covered).sum())
+    swept = (f"the sweep covers {samples.tau_ns.min():.4g}-{samples.tau_ns.max():.4g} ns, the rig's C "
+             f"{pmd.time_ns[0]:.4g}-{pmd.time_ns[-1]:.4g} ns")
+    if uncovered == len(pmd.time_ns):
+        raise NlosError(f"the sweep reaches none of the rig's {len(pmd.time_ns)} time bins ({swept}), so C would be "
+                        f"all zero; check --time-offset (ns, added to every delay) and the rig's [pmd] time "
+                        f"window. Nothing was written")
     if uncovered:
-        progress.note(f"note: the sweep does not reach {uncovered} of {len(pmd.time_ns)} time bins; C is 0 there")
+        label = "warning" if 2 * uncovered > len(pmd.time_ns) else "note"
+        progress.note(f"{label}: the sweep does not reach {uncovered} of {len(pmd.time_ns)} time bins; C is 0 there "
+                      f"({swept})")
     progress.note(f"C ({settings.model}): {estimate.correlation.shape[0]} x {estimate.correlation.shape[1]}, "
                   f"condition number {estimate.condition_number:.4g}")
     progress.note(f"singular spectrum: {spectrum_summary(estimate.singular_values)}")

@@ -97,6 +97,9 @@ def load_inputs(capture, calibration, geometry: str = "auto") -> PrefactorInput:
     if phases.shape != cal_phases.shape or not np.allclose(phases, cal_phases):
         raise NlosError("mismatched phases between the capture and the calibration")
     correlation = calibration.array("correlation").astype(np.float64)
+    if not np.any(np.nan_to_num(correlation)):
+        raise NlosError(f"the calibration {str(calibration.path)!r} has an all-zero C: it maps no time bin to the "
+                        f"measurements (a sweep that missed the rig's time window?); calibrate again")
     time_ns = calibration.array("time_ns")
     if correlation.shape != (len(freqs) * len(phases), len(time_ns)):
         raise NlosError(f"the calibration's correlation has shape {correlation.shape}, expected "

@@ -381,6 +381,9 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             raise NlosError(f"mismatched frequencies: the capture has {len(freqs)}, the calibration {len(cal_freqs)} "
                             f"(or different values)")
         correlation = calibration.array("correlation").astype(np.float64)
+        if not np.any(np.nan_to_num(correlation)):
+            raise NlosError(f"the calibration {str(calibration.path)!r} has an all-zero C: it maps no time bin to the "
+                            f"measurements (a sweep that missed the rig's time window?); calibrate again")
         time_ns = calibration.array("time_ns")
         pixel_index, points, normals = model.valid_pixels(rig, wall)
         valid = source.array("valid")

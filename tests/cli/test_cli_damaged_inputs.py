@@ -132,3 +132,17 @@ def test_disk_full_while_writing_leaves_the_old_output_and_says_so(stores, tmp_p
     assert result.exit_code == 1 and "No space left on device" in result.text
     assert "nothing was written" in result.text and "untouched" in result.text and "Traceback" not in result.output
     assert open_store(out).id == old_id and sorted(p.name for p in tmp_path.iterdir()) == ["t.zarr"]
+
+
+def test_an_all_zero_correlation_is_refused_by_name(stores, tmp_path):
+    """A calibration whose C is all zero (read with --no-verify here; calibrate itself refuses to
+    write one) gives a message, not prefactor's zero transient or reconstruct's traceback."""
+    folder, capture, calibration = stores
+    zero = copy_of(calibration, tmp_path, "zero.zarr")
+    change(zero, "correlation", np.zeros_like)
+    for args in (("prefactor", capture, "--calibration", zero, "-o", tmp_path / "t.zarr"),
+                 ("reconstruct", capture, "--calibration", zero, "-o", tmp_path / "v.zarr", "--max-iter", "2")):
+        result = invoke(*args, "--no-verify")
+        assert result.exit_code == 1, result.output
+        assert "has an all-zero C" in result.text and "Traceback" not in result.output
+    assert not (tmp_path / "t.zarr").exists() and not (tmp_path / "v.zarr").exists()

@@ -144,6 +144,16 @@ def test_calibrate_refuses_another_rig(stores, paper_rig, tmp_path):
         CalibrateSettings(saturation_limit=1.5)
 
 
+def test_a_sweep_that_reaches_no_time_bin_is_refused(stores, small_rig, tmp_path):
+    """A delay offset that moves the whole sweep outside C's time window would give an all-zero C
+    (prefactor then writes a zero transient, reconstruct fails): refused, naming both ranges and
+    --time-offset, and nothing is written."""
+    with pytest.raises(NlosError, match=r"reaches none of the rig's \d+ time bins \(the sweep covers .* ns, the "
+                                        r"rig's C .* ns\), so C would be all zero; check --time-offset"):
+        calibrate(stores["sweep"], tmp_path / "c.zarr", small_rig, CalibrateSettings(time_offset_ns=1e9))
+    assert not (tmp_path / "c.zarr").exists()
+
+
 def test_prefactor_output_has_the_layout_of_simulate_transient(stores):
     out = prefactor(stores["capture"], stores["root"] / "tik.zarr", stores["calib"], PrefactorSettings("tikhonov"))
     got = open_store(out["output"], "transient", verify=True)
