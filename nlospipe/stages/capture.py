@@ -34,10 +34,10 @@ from pathlib import Path
 
 import numpy as np
 
-from nlospipe.devices.camera import Roi, difference_images
+from nlospipe.devices.camera import FRAME_PERIOD_MAX_US, Roi, difference_images
 from nlospipe.devices.errors import DeviceError, DeviceLimitError
-from nlospipe.devices.modulation import (check_frequency, check_shutter, frame_period_for_duty, phase_word,
-                                         phase_word_delay_ns)
+from nlospipe.devices.modulation import (check_frequency, check_shutter, duty_cycle, frame_period_for_duty,
+                                         phase_word, phase_word_delay_ns)
 from nlospipe.errors import OutputExistsError, SettingsError, StoreError
 from nlospipe.progress import QUIET
 from nlospipe.rig.compare import DATA_SECTIONS, rig_differences
@@ -208,7 +208,7 @@ class CapturePlan:
     frame_periods_us: tuple[int, ...]
     frames: int
     dark_frames: int
-    duty_cycle: float
+    duty_cycle: float  # what the frame periods give (the largest over the shutters), at most the one asked for
     delays_ns: np.ndarray | None = None
     roi: Roi | None = None
     patch: object = None
@@ -258,6 +258,11 @@ def plan_capture(rig: Rig, settings: CaptureSettings, modulation_profile, subfra
         raise DeviceLimitError(f"duty cycle {100 * duty:g} % is not below the {limit:g} % limit of "
                                f"{modulation_profile.name}")
     periods = tuple(max(frame_period_min_us, frame_period_for_duty(s, subframes, duty)) for s in shutters)
+    if max(periods) > FRAME_PERIOD_MAX_US:
+        raise DeviceLimitError(f"a duty cycle of {duty:g} ({100 * duty:g} %) paces frames {max(periods) / 6e7:.4g} "
+                               f"minutes apart, longer than the camera can be told "
+                               f"({FRAME_PERIOD_MAX_US / 6e7:.3g} min); --duty-cycle is a fraction: 0.03 is 3 %")
+    duty = max(duty_cycle(s, p, subframes) for s, p in zip(shutters, periods))  # what the periods give
     groups = tuple(phase_groups(pmd.phases_deg))
     delays = roi = patch = None
     if settings.calibration:

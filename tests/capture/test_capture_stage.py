@@ -79,6 +79,11 @@ def test_plan_limits_and_hardware_estimate(paper_rig):
         plan_capture(paper_rig, CaptureSettings(frames=10, duty_cycle=0.04), profile)
     with pytest.raises(DeviceLimitError, match="100.5 MHz is outside"):
         plan_capture(paper_rig, CaptureSettings(frames=10), ModulationProfile(frequency_max_mhz=100.0))
+    short = plan_capture(paper_rig, CaptureSettings(frames=10, shutters_us=(100,)), profile, 4, 11_111)
+    assert short.frame_periods_us == (11_111,)  # the camera's minimum period sets the pace ...
+    assert short.duty_cycle == pytest.approx(4 * 100 / 11_111)  # ... and the duty cycle it gives, 3.6 %
+    with pytest.raises(DeviceLimitError, match="paces frames 128 minutes apart, longer than the camera can be told"):
+        plan_capture(paper_rig, CaptureSettings(frames=10, duty_cycle=1e-6), profile)
 
 
 # -- the loop -----------------------------------------------------------------------------------
@@ -99,7 +104,7 @@ def test_capture_store(rigs, tmp_path):
     md = store.metadata
     assert md["devices"]["camera"]["serial"] == "NLSIM0001" and md["devices"]["kind"] == "sim"
     assert md["sessions"][0]["outcome"] == "complete" and md["exposure_scale"] == 1.0
-    assert md["shutters_us"] == [1920] and md["duty_cycle"] == pytest.approx(0.0396)
+    assert md["shutters_us"] == [1920] and md["duty_cycle"] == pytest.approx(4 * 1920 / 193_940)  # achieved
     report = bench.report()
     assert report["serial_errors"] == [] and report["duty_violations"] == 0 and report["unknown_frequencies_mhz"] == []
 

@@ -131,6 +131,7 @@ def test_usb_path_runs_the_same_driver_against_the_emulated_backend(tmp_path, ri
     (("--device", "sim", "--resume", "--overwrite"), "not both"),
     (("--device", "sim", "--duty-cycle", "4"), "the duty cycle (--duty-cycle) is a fraction in (0, 1), got 4"),
     (("--device", "sim", "--duty-cycle", "0.05"), "duty cycle 5 % is not below the 4 % limit"),
+    (("--device", "sim", "--duty-cycle", "1e-6"), "longer than the camera can be told (71.6 min)"),
 ])
 def test_bad_options(tmp_path, args, message):
     result = invoke("capture", "--rig", SMALL, "-o", tmp_path / "c.zarr", *args)
