@@ -6,7 +6,8 @@ from pathlib import Path
 
 import typer
 
-from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, RIG_HELP, load_rig_option, user_errors
+from nlospipe.cli.common import (NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, RIG_HELP, load_rig_option, user_errors,
+                                 with_flag_names)
 
 
 @user_errors
@@ -28,9 +29,15 @@ def calibrate(
 ):
     """Estimate C (DN per electron, measurements x time bins) from a delay sweep; write a calibration store."""
     from nlospipe.cli.display import RichProgress, console
+    from nlospipe.errors import SettingsError
     from nlospipe.stages.calibrate import CalibrateSettings, calibrate as run
 
-    settings = CalibrateSettings(model, saturation_limit, time_offset, ambient_dn)
+    try:
+        settings = CalibrateSettings(model, saturation_limit, time_offset, ambient_dn)
+    except ValueError as exc:
+        raise SettingsError(with_flag_names(str(exc), {"model": "--model", "saturation_limit": "--saturation-limit",
+                                                       "time_offset_ns": "--time-offset", "ambient_dn": "--ambient-dn"})
+                            ) from exc
     summary = run(capture, output, load_rig_option(rig), settings, geometry, overwrite, RichProgress())
     console.print(f"wrote calibration store {summary['output']} (condition number {summary['condition_number']:.4g}, "
                   f"{summary['rejected_rows']} rejected rows, {summary['seconds']:.2f} s)")

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, RIG_HELP, load_rig_option, user_errors
+from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, RIG_HELP, load_rig_option, user_errors, with_flag_names
 
 
 @user_errors
@@ -87,9 +87,14 @@ def capture(
         sim = dict(seed=seed, ambient=ambient, samples_per_voxel=None if calibration else samples_per_voxel)
     else:
         sim = {}
-    settings = CaptureSettings(frames=frames, calibration=calibration, shutters_us=tuple(shutter_us or ()),
-                               dark_frames=dark_frames, duty_cycle=duty_cycle, outlier_sigma=outlier_sigma,
-                               device=device, scene=scene, **sim)
+    try:
+        settings = CaptureSettings(frames=frames, calibration=calibration, shutters_us=tuple(shutter_us or ()),
+                                   dark_frames=dark_frames, duty_cycle=duty_cycle, outlier_sigma=outlier_sigma,
+                                   device=device, scene=scene, **sim)
+    except ValueError as exc:
+        raise SettingsError(with_flag_names(str(exc), {"frames": "--frames", "dark_frames": "--dark-frames",
+                                                       "outlier_sigma": "--outlier-sigma",
+                                                       "the shutter list": "the --shutter-us list"})) from exc
     kind = "calibration_capture" if calibration else "capture"
     state = preflight(rig_loaded, settings, output, resume=resume, overwrite=overwrite)
     if resume and state == "complete":

@@ -46,7 +46,12 @@ def prefactor(
         raise SettingsError(with_flag_names(str(exc), {"iterations": "--iterations", "lambda_res": "--lambda-res",
                                                        "lambda_t": "--lambda-t", "lambda_s": "--lambda-s",
                                                        "tol": "--tol", "the Huber threshold": "--huber (the Huber threshold)"})) from exc
-    settings = PrefactorSettings(method, tikhonov_lambda, tikhonov_rule, kaiser_beta, heide, geometry)
+    try:
+        settings = PrefactorSettings(method, tikhonov_lambda, tikhonov_rule, kaiser_beta, heide, geometry)
+    except ValueError as exc:
+        raise SettingsError(with_flag_names(str(exc), {"method": "--method", "tikhonov_lambda": "--tikhonov-lambda",
+                                                       "tikhonov_rule": "--tikhonov-rule", "kaiser_beta": "--kaiser-beta",
+                                                       "geometry": "--geometry"})) from exc
     summary = run(capture, output, calibration, settings, overwrite, RichProgress())
     state = "" if summary["converged"] is None else (", converged" if summary["converged"] else ", stopped at its iteration limit")
     console.print(f"wrote transient store {summary['output']} ({summary['method']}: relative residual "

@@ -59,7 +59,8 @@ class CalibrateSettings:
         if self.model not in ("measured", "harmonic"):
             raise SettingsError(f"model must be 'measured' or 'harmonic', got {self.model!r}")
         if not 0.0 < self.saturation_limit <= 1.0:
-            raise SettingsError(f"saturation_limit must be in (0, 1], got {self.saturation_limit}")
+            raise SettingsError(f"saturation_limit must be in (0, 1], a fraction of full scale (0.8 is 80 %), "
+                                f"got {self.saturation_limit:g}")
         if not np.isfinite(self.time_offset_ns):
             raise SettingsError("time_offset_ns must be finite")
         if self.ambient_dn is not None and not (np.isfinite(self.ambient_dn) and self.ambient_dn >= 0):
