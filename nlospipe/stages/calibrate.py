@@ -124,6 +124,10 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
     """
     output = check_output_path(output, overwrite, [p for p in (input_path, geometry_path) if p is not None],
                                "calibration")
+    if geometry_path is not None:  # its files are read after C is estimated: check them first
+        from nlospipe.stages.geometry_calibration import check_geometry_file
+
+        check_geometry_file(geometry_path)
     t0 = time.perf_counter()
     source = open_store(input_path, "calibration_capture")
     check_same_rig(source.rig, rig.to_dict(), f"the calibration capture {str(input_path)!r}", "the --rig file",
@@ -148,6 +152,11 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
     _, direct_times = patch_pixels(rig, meta)
     t_direct = float(direct_times.mean())
     ambient, ambient_source = _ambient_level(rig, source, settings, taps.gain_e_per_dn, meta, progress)
+    seen = np.nanmedian(source.array("intensity"))
+    if settings.ambient_dn is not None and not settings.ambient_dn < seen:
+        raise NlosError(f"--ambient-dn {settings.ambient_dn:g} DN is not below the A + B level the sweep saw with the "
+                        f"laser on (median {seen:.4g} DN): the laser-off level must be lower; leave --ambient-dn out "
+                        f"to use the capture's own laser-off reading")
     samples = cf.sweep_samples(measurements, source.array("intensity"), source.array("saturated_fraction"),
                                source.array("delays_ns"), t_direct, taps.gain_e_per_dn, taps.full_scale_dn,
                                ambient, settings.saturation_limit, settings.time_offset_ns)

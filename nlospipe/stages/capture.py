@@ -827,8 +827,9 @@ def _partial_message(writer, target: Path, output: Path) -> str:
     if writer is None:
         return "no store was created" + (f"; {str(output)!r} is untouched" if target != output else "")
     done = writer.done()
+    again = "--resume in place of --overwrite" if target != output else "--resume"
     message = (f"the partial store {str(target)!r} keeps {int(done.sum())} of {done.size} frequencies; "
-               f"continue with the same command and --resume")
+               f"continue with the same command and {again}")
     if target != output:
         message += f" (the previous store {str(output)!r} is untouched; the new one replaces it when complete)"
     return message

@@ -101,6 +101,18 @@ def load_geometry(path: str | Path) -> tuple[GeometrySettings, Path]:
     return load_toml_dataclass(GeometrySettings, path, "geometry file"), path.parent
 
 
+def check_geometry_file(path: str | Path) -> None:
+    """Fail before any work when the geometry file, or a file it names, is missing or malformed."""
+    settings, base = load_geometry(path)
+    named = [settings.measured.wall_points]
+    if settings.images is not None:
+        named += [settings.images.wall, *settings.images.views, settings.images.spot]
+    for name in filter(None, named):
+        if not (base / name).is_file():
+            raise NlosError(f"geometry file {str(path)!r} names {name!r}, which does not exist (looked for "
+                            f"{str(base / name)!r}; names are relative to the geometry file)")
+
+
 def read_image(path: Path) -> np.ndarray:
     """A 2-D float image from .tif/.tiff (tifffile) or .npy."""
     if not path.is_file():

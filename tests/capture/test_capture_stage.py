@@ -196,7 +196,7 @@ def test_an_interrupted_overwrite_keeps_the_old_store_and_resume_replaces_it(rig
     old, _ = run(rig, tmp_path / "c.zarr", frames=2)
     old_id = open_store(tmp_path / "c.zarr").id
     run(rig, tmp_path / "clean.zarr")
-    with pytest.raises(CaptureInterrupted, match=r"(?s)c.zarr.new.*keeps 3 of 5.*--resume.*previous store .* untouched"):
+    with pytest.raises(CaptureInterrupted, match=r"(?s)c.zarr.new.*keeps 3 of 5.*same command and --resume in place of --overwrite.*previous store .* untouched"):
         run(rig, tmp_path / "c.zarr", overwrite=True, progress=InterruptAt(4))
     kept = open_store(tmp_path / "c.zarr", "capture", verify=True)      # the old capture, whole
     assert kept.id == old_id and kept.settings["frames"] == 2

@@ -91,6 +91,12 @@ def test_clear_errors_for_bad_input(run, tmp_path):
          "--saturation-limit must be in (0, 1], a fraction of full scale (0.8 is 80 %), got 80"),
         (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr",
           "--kaiser-beta", "-1"), "--kaiser-beta must be >= 0"),
+        (("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", tmp_path / "c.zarr", "--ambient-dn", "1e6"),
+         "--ambient-dn 1e+06 DN is not below the A + B level the sweep saw with the laser on"),
+        (("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", tmp_path / "c.zarr", "--geometry",
+          tmp_path / "none.toml"), "geometry file"),
+        (("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", tmp_path / "c.zarr", "--geometry",
+          tmp_path / "points.toml"), "names 'pts.npz', which does not exist"),
         (("prefactor", run / "capture.zarr", "--calibration", tmp_path / "none.zarr", "-o", tmp_path / "t.zarr"),
          "does not exist"),
         (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", tmp_path / "t.zarr"),
@@ -106,10 +112,12 @@ def test_clear_errors_for_bad_input(run, tmp_path):
         (("prefactor", run / "capture.zarr", "--calibration", run / "sweep.zarr", "-o", run / "capture.zarr",
           "--overwrite"), "is this command's input"),
     ]
+    (tmp_path / "points.toml").write_text('[measured]\nwall_points = "pts.npz"\n')
     for args, message in cases:
         result = invoke(*args)
         assert result.exit_code == 1, (args, result.output)
         assert message in result.text, (args, result.text)
+        assert "singular spectrum" not in result.text, args  # refused before C is estimated
     result = invoke("prefactor", run / "capture.zarr", "-o", tmp_path / "t.zarr")     # --calibration is required
     assert result.exit_code == 2 and "Missing option '--calibration'" in result.text
     invoke("simulate", "correlation", "--rig", PAPER, "-o", tmp_path / "paper.zarr")
