@@ -780,6 +780,10 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
         bench = devices.bench.report() if devices.bench is not None else None
         writer.update_metadata(sessions=sessions, **({"emulator": bench} if bench else {}))
         store = writer.finalize()
+        if not settings.calibration:  # a sweep's saturated rows are calibrate's to reject
+            note = saturation_note(store.array("saturated"), store.array("valid"))
+            if note:
+                progress.note(note)
         path = store.path
         if target != output:  # the replaced store goes only now, with the new one complete
             swap_into_place(target, output)
@@ -821,6 +825,19 @@ def _end_session(writer, outcome: str, devices: Devices) -> None:
         writer.update_metadata(sessions=sessions, **extra)
     except (StoreError, OSError, KeyError):
         pass
+
+
+def saturation_note(saturated: np.ndarray, valid: np.ndarray) -> str | None:
+    """A note (a warning above 5 %) when valid pixels of a capture are saturated: ``saturated``
+    (H, W, F, P) bool, ``valid`` (H, W); prefactor and reconstruct leave such pixels out."""
+    hit = saturated.reshape(*valid.shape, -1).any(axis=-1) & valid
+    count, total = int(hit.sum()), int(valid.sum())
+    if count == 0 or total == 0:
+        return None
+    share = count / total
+    return (f"{'warning' if share > 0.05 else 'note'}: {count} of {total} pixels ({100 * share:.3g} %) are saturated "
+            f"in some measurement; prefactor and reconstruct leave them out. Shorten --shutter-us, or give several "
+            f"(--shutter-us 1920 --shutter-us 480) to merge exposures (HDR)")
 
 
 def _partial_message(writer, target: Path, output: Path) -> str:

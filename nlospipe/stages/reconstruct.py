@@ -395,6 +395,12 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         values = measurements.reshape(len(pixel_index), -1).astype(np.float64)
         bad = saturated.reshape(len(pixel_index), -1).any(axis=1)
         info["saturated_pixels"] = int(bad.sum())
+        if bad.all():
+            raise NlosError(f"every pixel of the capture {str(input_path)!r} is saturated in some measurement, so "
+                            f"none can be used; capture again with a shorter --shutter-us (or several, for HDR)")
+        if bad.any():
+            progress.note(f"{'warning' if bad.mean() > 0.05 else 'note'}: {int(bad.sum())} of {len(bad)} pixels "
+                          f"({100 * bad.mean():.3g} %) are saturated in some measurement and are left out")
         values[bad] = np.nan
         variance = source.array("variance")[pixel_index[:, 0], pixel_index[:, 1]].reshape(values.shape)
         warning = model.signal_warning(values, variance.astype(np.float64), source.metadata.get("frames"),

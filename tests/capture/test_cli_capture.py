@@ -149,3 +149,32 @@ def test_capture_does_not_import_the_solver_stack(tmp_path, rig_files):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "HEAVY []" in done.stdout
+
+
+def test_saturation_is_reported_at_capture_and_at_reconstruct(tmp_path):
+    """Room light bright enough to saturate about half the pixels: the capture warns and says how
+    to avoid it, reconstruct says how many pixels it leaves out, and a capture saturated
+    everywhere is refused by reconstruct with the cause (it said 'all zero')."""
+    from capture_helpers import write_rig
+
+    import re
+
+    for irradiance in (0.42, 2.0):
+        rig = write_rig(tmp_path, f"bright{irradiance}", irradiance_w_m2=irradiance)
+        out = tmp_path / f"c{irradiance}.zarr"
+        result = invoke("capture", "--device", "sim", "--rig", rig, "--frames", "2", "-o", out)
+        assert result.exit_code == 0, result.output
+        found = re.search(r"warning: (\d+) of 374 pixels \(([\d.]+) %\) are saturated", result.text)
+        assert found and "Shorten --shutter-us" in result.text, result.output
+        count = int(found.group(1))
+        assert (100 < count < 300) if irradiance < 1 else count == 374  # about half, then all
+        assert open_store(out).array("saturated").any(axis=(2, 3)).sum() == count
+        calibration = tmp_path / f"C{irradiance}.zarr"
+        assert invoke("simulate", "correlation", "--rig", rig, "-o", calibration).exit_code == 0
+        result = invoke("reconstruct", out, "--calibration", calibration, "-o", tmp_path / f"v{irradiance}.zarr",
+                        "--max-iter", "2", "--irl1-rounds", "1")
+        if irradiance < 1:
+            assert result.exit_code == 0 and f"{count} of 374 pixels ({found.group(2)} %) are saturated" in result.text
+        else:
+            assert result.exit_code == 1 and "every pixel of the capture" in result.text, result.output
+            assert "all zero" not in result.text
