@@ -75,6 +75,12 @@ def capture(
     if device == "sim" and port is not None:
         raise SettingsError("--port is for --device usb")
     rig_loaded = load_rig_option(rig)
+    if not calibration:
+        from nlospipe.rig.geometry import time_window_note
+
+        note = time_window_note(rig_loaded)
+        if note:
+            console.print(note, markup=False)
     if device == "sim":
         from nlospipe.scenes.catalog import SCENES
 

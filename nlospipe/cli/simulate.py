@@ -73,7 +73,13 @@ def capture(
         raise SettingsError("--signal-electrons applies with --from-transient only")
     settings = _scene_settings(scene or "letters", frames, seed, ambient,
                                4 if samples_per_voxel is None else samples_per_voxel)
-    path = write_capture(load_rig_option(rig), settings, output, overwrite, RichProgress())
+    from nlospipe.rig.geometry import time_window_note
+
+    loaded = load_rig_option(rig)
+    note = time_window_note(loaded)
+    if note:
+        console.print(note, markup=False)
+    path = write_capture(loaded, settings, output, overwrite, RichProgress())
     console.print(f"wrote capture store {path}")
 
 

@@ -169,3 +169,33 @@ def path_length_m(laser_origin, laser_spot, points, wall_points, camera_position
     x_to_w = np.linalg.norm(w[:, None, :] - x[None, :, :], axis=-1)
     w_to_c = np.linalg.norm(w - c, axis=-1)
     return first + to_x[None, :] + x_to_w + w_to_c[:, None]
+
+
+def box_arrival_range_ns(rig: Rig, samples: int = 9) -> tuple[float, float]:
+    """Earliest and latest arrival (ns, Eq. 9) of light from the hidden-volume box: the box sampled
+    at ``samples`` points per axis, the wall at every 4th valid pixel each way. A coarse bound for
+    a sanity check (the model's support computes the exact one per voxel and patch); NaN when the
+    camera sees no wall."""
+    from nlospipe.grid import C_LIGHT_M_PER_NS
+
+    s = rig.settings
+    wall = wall_map(rig)
+    points = wall.points[::4, ::4][wall.valid[::4, ::4]]
+    if len(points) == 0:
+        return float("nan"), float("nan")
+    axes = [np.linspace(lo, hi, samples) for lo, hi in zip(s.volume.min_corner, s.volume.max_corner)]
+    box = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    path = path_length_m(s.laser.origin, s.laser.spot, box, points, s.camera.position)
+    return float(path.min()) / C_LIGHT_M_PER_NS, float(path.max()) / C_LIGHT_M_PER_NS
+
+
+def time_window_note(rig: Rig) -> str | None:
+    """A warning when no light from the box can arrive within the rig's time bins of C (a rig whose
+    positions are in millimetres, a box in the wrong place): such a capture holds no signal."""
+    first, last = box_arrival_range_ns(rig)
+    time_ns = rig.settings.pmd.time_ns
+    if np.isfinite(first) and (last < time_ns[0] or first > time_ns[-1]):
+        return (f"warning: light from the rig's hidden-volume box arrives at {first:.4g}-{last:.4g} ns, outside its "
+                f"time bins ({time_ns[0]:.4g}-{time_ns[-1]:.4g} ns): a capture would hold no light from the box. "
+                f"Check the rig's positions (metres, not millimetres) and its [volume] box")
+    return None

@@ -177,7 +177,7 @@ def valid_pixels(rig: Rig, wall: WallMap | None = None) -> tuple[np.ndarray, np.
 class Support:
     """What the scene's geometry can reach: the time bins ``bins`` (slice) any (patch, voxel)
     path lands in (one bin of margin each side), and the voxels ``active`` whose strongest
-    geometry weight reaches ``prune`` times the grid's strongest (None: all); ``first_ns`` and
+    geometry weight reaches ``prune`` times the strongest of their depth layer (None: all); ``first_ns`` and
     ``last_ns`` the earliest and latest arrival of any pair (ns; NaN when none reaches)."""
 
     bins: slice

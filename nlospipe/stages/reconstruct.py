@@ -468,6 +468,13 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
 
         reach = model.support(rig, patches, cubic, time_ns, settings.crop_time, settings.prune, margin,
                               progress=report)
+    window_ns = (float(time_ns[0]), float(time_ns[-1]))
+    if not np.isfinite(reach.first_ns) or reach.last_ns < window_ns[0] or reach.first_ns > window_ns[1]:
+        arrive = (f"light from the box would arrive at {reach.first_ns:.4g}-{reach.last_ns:.4g} ns"
+                  if np.isfinite(reach.first_ns) else "no path from the box reaches the wall patches")
+        raise NlosError(f"no path through the hidden-volume box lands in the data's time window: {arrive}, the "
+                        f"data cover {window_ns[0]:.4g}-{window_ns[1]:.4g} ns. Check the rig's positions (metres, "
+                        f"not millimetres), its [volume] box and the time axis")
     if substeps > 1 and reach.active is not None:
         reach = replace(reach, active=np.repeat(reach.active, substeps, axis=0))
     info["time_bins"] = [int(reach.bins.start), int(reach.bins.stop)]

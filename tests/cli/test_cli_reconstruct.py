@@ -587,3 +587,22 @@ def test_info_says_when_the_orientation_pass_was_skipped(stores, tmp_path):
     code, out = run("info", volume, "--quick")
     assert code == 0, out
     assert "orientation pass skipped (needs 3.20 GB)" in " ".join(out.split()) and "None columns" not in out
+
+
+def test_a_rig_in_millimetres_is_caught_at_capture_and_refused_at_reconstruct(tmp_path):
+    """Camera and laser positions typed in millimetres: simulate capture warns that no light from
+    the box reaches the time bins, and reconstruct refuses, naming both time ranges (it ran 0
+    iterations and wrote an empty volume)."""
+    text = Path(SMALL).read_text().replace('"../correlation/', f'"{Path(SMALL).parent.parent / "correlation"}/')
+    for old, new in (("position = [1.0, 0.0, 2.0]", "position = [1000.0, 0.0, 2000.0]"),
+                     ("origin = [1.1, 0.0, 2.0]", "origin = [1100.0, 0.0, 2000.0]")):
+        assert text.count(old) == 1, old
+        text = text.replace(old, new)
+    rig = tmp_path / "mm.toml"
+    rig.write_text(text)
+    code, out = run("simulate", "capture", "--rig", rig, "--frames", "2", "-o", tmp_path / "c.zarr")
+    assert code == 0 and "outside its time bins (22.44-87.78 ns)" in out and "millimetres" in out, out
+    assert run("simulate", "correlation", "--rig", rig, "-o", tmp_path / "C.zarr")[0] == 0
+    code, out = run("reconstruct", tmp_path / "c.zarr", "--calibration", tmp_path / "C.zarr", "-o", tmp_path / "v.zarr")
+    assert code == 1 and "no path through the hidden-volume box lands in the data's time window" in out, out
+    assert "the data cover 22.44-87.78 ns" in out and not (tmp_path / "v.zarr").exists()

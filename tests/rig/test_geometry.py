@@ -9,8 +9,8 @@ import pytest
 
 from nlospipe.errors import SettingsError
 from nlospipe.rig.config import rig_from_dict
-from nlospipe.rig.geometry import (camera_axes, path_length_m, pixel_rays, valid_pixel_mask, volume_grid,
-                                   wall_map)
+from nlospipe.rig.geometry import (box_arrival_range_ns, camera_axes, path_length_m, pixel_rays, time_window_note,
+                                   valid_pixel_mask, volume_grid, wall_map)
 
 
 def rig_with(base_rig, **sections):
@@ -202,3 +202,22 @@ def test_vignetting_is_cos4_or_ones_when_off(straight_rig):
     off = rig_with(straight_rig, camera={"vignetting": False})
     assert off.settings.camera.vignetting is False and straight_rig.settings.camera.vignetting is True
     np.testing.assert_array_equal(vignetting(off), np.ones((H, W)))
+
+
+def test_the_box_arrival_range_and_a_rig_in_millimetres(small_rig):
+    """The coarse arrival range brackets the exact per-voxel one; camera and laser positions typed in
+    millimetres put the box's light far outside C's time bins, which the note says."""
+    from nlospipe.grid import C_LIGHT_M_PER_NS
+
+    first, last = box_arrival_range_ns(small_rig)
+    s = small_rig.settings
+    wall = wall_map(small_rig)
+    exact = path_length_m(s.laser.origin, s.laser.spot, volume_grid(small_rig).centres().reshape(-1, 3),
+                          wall.valid_points(), s.camera.position) / C_LIGHT_M_PER_NS
+    assert first <= exact.min() + 0.1 and exact.max() - 0.1 <= last  # within a bin of 0.33 ns
+    assert last - first < 1.2 * (exact.max() - exact.min())
+    assert time_window_note(small_rig) is None
+    mm = rig_with(small_rig, camera={"position": [1000.0 * v for v in s.camera.position]},
+                  laser={"origin": [1000.0 * v for v in s.laser.origin]})
+    note = time_window_note(mm)
+    assert note.startswith("warning: light from the rig's hidden-volume box arrives at 1.5") and "millimetres" in note
