@@ -15,3 +15,8 @@ class StoreError(NlosError):
 
 class OutputExistsError(StoreError):
     """The output store exists and ``--overwrite`` was not given."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the process is (``nlospipe.cli.main`` installs the handler) so that a
+    command stops as cleanly as on Ctrl-C: a KeyboardInterrupt to every ``except``/``finally``."""

@@ -56,5 +56,15 @@ def _root(version: bool = typer.Option(False, "--version", "-V", metavar="", cal
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point. SIGTERM (``timeout``, ``kill``, a batch scheduler stopping a
+    worker) is turned into the same clean stop as Ctrl-C: partial stores stay resumable and marked,
+    temporary folders and locks go, and the command exits with 143 (Ctrl-C: 130)."""
+    import signal
+
+    from nlospipe.errors import Terminated
+
+    def terminate(signum, frame):
+        raise Terminated()
+
+    signal.signal(signal.SIGTERM, terminate)
     app()

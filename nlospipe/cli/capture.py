@@ -120,8 +120,9 @@ def capture(
     except CaptureInterrupted as exc:
         from rich.markup import escape
 
-        console.print(f"[bold red]interrupted[/]: {escape(exc.message)}")
-        raise typer.Exit(130) from None
+        console.print(f"[bold red]{'terminated (SIGTERM)' if exc.terminated else 'interrupted'}[/]: "
+                      f"{escape(exc.message)}")
+        raise typer.Exit(143 if exc.terminated else 130) from None
     if result.note:
         console.print(f"{kind} store {result.path}: {result.note}")
         return

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from nlospipe.errors import NlosError
+from nlospipe.errors import NlosError, Terminated
 
 
 def user_errors(command):
@@ -32,9 +32,10 @@ def user_errors(command):
         except NlosError as exc:
             console.print(f"[bold red]error:[/] {escape(str(exc))}")  # "[camera]" is text, not markup
             raise typer.Exit(1) from None
-        except KeyboardInterrupt:
-            console.print("[bold red]interrupted[/]: no output store was written")
-            raise typer.Exit(130) from None
+        except KeyboardInterrupt as exc:
+            stopped = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+            console.print(f"[bold red]{stopped}[/]: no output store was written")
+            raise typer.Exit(143 if isinstance(exc, Terminated) else 130) from None
         except OSError as exc:  # a read or write the stage did not expect to fail (disk full, permissions)
             where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
             console.print(f"[bold red]error:[/] {escape(exc.strerror or str(exc))}{escape(where)}")
@@ -60,7 +61,7 @@ def load_rig_option(path: Path):
     from nlospipe.rig.config import load_rig, rig_from_dict
 
     if Path(path).is_dir():
-        from nlospipe.errors import NlosError
+        from nlospipe.errors import NlosError, Terminated
         from nlospipe.stores.store import open_store
 
         store = open_store(path, allow_partial=True)  # a partial capture's rig was recorded when it began

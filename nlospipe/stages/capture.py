@@ -38,7 +38,7 @@ from nlospipe.devices.camera import FRAME_PERIOD_MAX_US, Roi, difference_images
 from nlospipe.devices.errors import DeviceError, DeviceLimitError
 from nlospipe.devices.modulation import (check_frequency, check_shutter, duty_cycle, frame_period_for_duty,
                                          phase_word, phase_word_delay_ns)
-from nlospipe.errors import OutputExistsError, SettingsError, StoreError
+from nlospipe.errors import OutputExistsError, SettingsError, StoreError, Terminated
 from nlospipe.progress import QUIET
 from nlospipe.rig.compare import DATA_SECTIONS, rig_differences
 from nlospipe.rig.calibration_patch import calibration_patch, sweep_delays_ns
@@ -404,11 +404,12 @@ class Devices:
 
 # -- the loop ------------------------------------------------------------------------------------
 class CaptureInterrupted(KeyboardInterrupt):
-    """Ctrl-C during a capture; ``message`` says what the partial store keeps."""
+    """Ctrl-C (or SIGTERM: ``terminated``) during a capture; ``message`` says what the partial store keeps."""
 
-    def __init__(self, message: str):
+    def __init__(self, message: str, terminated: bool = False):
         super().__init__(message)
         self.message = message
+        self.terminated = terminated
 
 
 @dataclass
@@ -790,9 +791,10 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
             path = output
         return CaptureResult(path, True, len(done), len(done), written, devices.retries - retries0,
                              time.perf_counter() - t0, plan.hardware_seconds(written))
-    except KeyboardInterrupt:
-        outcome = "interrupted (Ctrl-C)"
-        raise CaptureInterrupted(_partial_message(writer, target, output)) from None
+    except KeyboardInterrupt as exc:
+        outcome = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted (Ctrl-C)"
+        raise CaptureInterrupted(_partial_message(writer, target, output), terminated=isinstance(exc, Terminated)) \
+            from None
     except DeviceError as exc:
         outcome = f"device fault: {exc}"
         if writer is None:

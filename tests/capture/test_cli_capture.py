@@ -178,3 +178,28 @@ def test_saturation_is_reported_at_capture_and_at_reconstruct(tmp_path):
         else:
             assert result.exit_code == 1 and "every pixel of the capture" in result.text, result.output
             assert "all zero" not in result.text
+
+
+def test_sigterm_stops_a_capture_as_cleanly_as_ctrl_c(tmp_path):
+    """SIGTERM (timeout, kill, a scheduler) mid-capture: exit status 143, a partial store whose
+    session says so and no lock left (before, the process died on the spot and left its lock)."""
+    import signal
+    import time
+
+    out = tmp_path / "c.zarr"
+    args = [sys.executable, "-m", "nlospipe", "capture", "--device", "sim", "--rig", str(SMALL), "--frames", "3000",
+            "-o", str(out)]
+    process = subprocess.Popen(args, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (out / "done").exists():
+        time.sleep(0.1)
+    time.sleep(1.5)  # some frequencies in
+    process.send_signal(signal.SIGTERM)
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 143, output
+    text = " ".join(output.split())
+    assert "terminated (SIGTERM): the partial store" in text and "continue with the same command and --resume" in text
+    store = open_store(out, "capture", allow_partial=True)
+    assert not store.record["complete"] and 0 < store.array("done").sum() < 23
+    assert store.metadata["sessions"][-1]["outcome"] == "terminated (SIGTERM)"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.zarr"]  # no lock beside it
