@@ -48,7 +48,7 @@ def info(
     if record.get("rig"):
         console.print(f"  rig: {record['rig'].get('name')}")
     for key, value in (record.get("settings") or {}).items():
-        console.print(f"  setting {key} = {value}")
+        console.print(f"  setting {key} = {shown_value(value)}")
     for ref in record.get("inputs") or []:
         console.print(f"  input {ref['kind']} {ref['path']} (id {ref['id'][:8]}, {str(ref['checksum'])[:19]}...)")
     convergence = (record.get("metadata") or {}).get("convergence")
@@ -71,11 +71,21 @@ def info(
                       f"{orientation.get('mean_abs_slope_y', float('nan')):.2f}), facets of "
                       f"{orientation.get('facet_samples')} x {orientation.get('facet_samples')} samples{band}; the "
                       f"convergence above is the solve on facets")
+    sessions = (record.get("metadata") or {}).get("sessions")
+    if isinstance(sessions, list) and sessions and isinstance(sessions[-1], dict):
+        last = sessions[-1]
+        console.print(f"  sessions: {len(sessions)}; the last began {last.get('started')}, outcome "
+                      f"{last.get('outcome', 'still running or killed')}, {last.get('retries', 0)} device retries")
+    if record["kind"] == "capture" and opened.has("saturated") and opened.has("valid"):
+        valid = opened.array("valid")
+        hit = opened.array("saturated").reshape(*valid.shape, -1).any(axis=-1) & valid
+        console.print(f"  saturated pixels: {int(hit.sum())} of {int(valid.sum())} valid (left out by prefactor and "
+                      f"reconstruct)")
     for key, value in (record.get("metadata") or {}).items():
-        if key == "convergence":
+        if key in ("convergence", "sessions", "progress"):
             continue
         if not isinstance(value, (dict, list)) or len(json.dumps(value)) < 100:
-            console.print(f"  {key}: {value}")
+            console.print(f"  {key}: {shown_value(value)}")
     table = Table(title="arrays", show_lines=False)
     for column in ("name", "shape", "dtype", "axes", "units"):
         table.add_column(column, overflow="fold")  # whole names even at 80 columns
@@ -92,6 +102,20 @@ def info(
         console.print("checksum not verified: a partial store gets its checksum when it is complete")
     else:
         console.print("checksum verified")
+
+
+def shown_value(value):
+    """A setting or metadata value as ``info`` prints it: floats to 6 significant digits (also in
+    lists and short mappings), everything else as it is."""
+    if isinstance(value, bool) or value is None:
+        return value
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, list):
+        return "[" + ", ".join(str(shown_value(v)) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k!r}: {shown_value(v)}" for k, v in value.items()) + "}"
+    return value
 
 
 def shown_units(units: str, calibrated: bool) -> str:

@@ -37,6 +37,7 @@ def test_fault_then_info_partial_then_resume(tmp_path, rig_files):
     assert "error:" in cut.text and "partial store" in cut.text and "keeps 2 of 5 frequencies" in cut.text
     info = invoke("info", out)
     assert info.exit_code == 0 and "partial" in info.text and "2 of 5 frequency slices written" in info.text
+    assert "sessions: 1; the last began" in info.text and "outcome device fault:" in info.text
     assert "checksum not verified: a partial store" in info.text
     plain = invoke(*args)
     assert plain.exit_code == 1 and "continue it with --resume" in plain.text

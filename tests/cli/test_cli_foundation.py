@@ -44,6 +44,9 @@ def test_simulate_capture_then_info(tmp_path):
     assert info.exit_code == 0, info.output
     assert "capture store" in info.text and "schema v1" in info.text and "complete" in info.text
     assert store.id in info.text and "checksum verified" in info.text
+    assert "saturated pixels: 0 of 374 valid" in info.text
+    gain = store.metadata["gain_e_per_dn"]
+    assert len(repr(gain)) > 8 and f"gain_e_per_dn: {gain:.6g} " in info.text  # floats to 6 digits
     quick = invoke("info", "--quick", out)
     assert quick.exit_code == 0 and "checksum not verified" in quick.text
 
