@@ -24,6 +24,7 @@ runner = CliRunner()
 SX, SY, BINS, DT, SPACING = 6, 4, 60, 0.01, 0.05
 SENSOR, LASER, SPOT = np.array([1.0, 0.0, 2.0]), np.array([1.1, 0.0, 2.0]), np.array([-0.5, 0.0, 0.0])
 VOLUME = "-0.6,-0.3,1.0,0.2,0.3,1.8"
+T_START = 2.4  # m: the window (24.1-26.5 ns of total path, with the bounces to and from the wall) holds paths through VOLUME (23.6-28.5 ns)
 
 
 def invoke(*args):
@@ -44,7 +45,7 @@ def tal_file(path, *, points=None, flag=False, seed=1, **change):
     fields = dict(H=np.random.default_rng(seed).random((BINS, len(points))).astype(np.float32), grid_shape=(SX, SY),
                   sensor_points=points, sensor_normals=np.broadcast_to([0, 0, 1.0], points.shape).copy(),
                   sensor_origin=SENSOR, laser_origin=LASER, laser_spot=SPOT, laser_normal=np.array([0, 0, 1.0]),
-                  t_start_m=1.5, delta_t_m=DT, accounts_first_last=flag, scene_info="scene: cubes\n") | change
+                  t_start_m=T_START, delta_t_m=DT, accounts_first_last=flag, scene_info="scene: cubes\n") | change
     return write_tal(path, TalCapture(**fields))
 
 
@@ -80,7 +81,7 @@ def test_import_records_the_file_rig_and_the_pixel_layout(tmp_path):
     assert s.pmd.time_step_ns == pytest.approx(step_ns)
     np.testing.assert_array_equal(vignetting(rig), 1.0)
     meta = store.metadata
-    assert (meta["method"], meta["source"], meta["native_delta_t_m"], meta["t_start_m"]) == ("exact", "tal", DT, 1.5)
+    assert (meta["method"], meta["source"], meta["native_delta_t_m"], meta["t_start_m"]) == ("exact", "tal", DT, T_START)
     assert meta["t_accounts_first_and_last_bounces"] is False and meta["source_file"] == str(src.resolve())
     assert meta["scene_info"] == "scene: cubes\n" and meta["grid"] == volume_grid(rig).to_dict()
     # pixels in row-major order; column = x index, row 0 = the top (largest y), as the nominal camera sees it
@@ -315,11 +316,14 @@ def test_bad_truth_files_are_named(tmp_path):
 
 
 def test_a_box_without_signal_and_an_l1_out_of_range_are_named(tmp_path):
-    """Reconstructing a box no light arrives from warns that the volume will be empty (it wrote an
-    empty volume without a word); an --l1 above NNLS's range under --solver auto says where it
-    applies (it was dropped without a word)."""
-    src, out = tal_file(tmp_path / "a.hdf5"), tmp_path / "far.zarr"
-    assert invoke("import", "tal", src, "-o", out, "--volume=-0.6,-0.3,6.0,0.2,0.3,6.8", "--voxel-size",
+    """A box whose paths land in the window but where the data hold no light warns that the volume
+    will be empty (it wrote an empty volume without a word); a box no path from which lands in
+    the window at all is refused, naming both time ranges; an --l1 above NNLS's range under
+    --solver auto says where it applies (it was dropped without a word)."""
+    light = np.zeros((BINS, SX * SY), np.float32)
+    light[:3] = 1.0  # light in the first bins only, before any path from the box arrives
+    src, out = tal_file(tmp_path / "a.hdf5", H=light), tmp_path / "late.zarr"
+    assert invoke("import", "tal", src, "-o", out, "--volume=-0.6,-0.3,1.4,0.2,0.3,1.8", "--voxel-size",
                   "0.1").exit_code == 0
     result = invoke("reconstruct", out, "-o", tmp_path / "v.zarr", "--max-iter", "2", "--data-support", "on",
                     "--l1", "2")
@@ -327,6 +331,12 @@ def test_a_box_without_signal_and_an_l1_out_of_range_are_named(tmp_path):
     assert "no voxel of the volume box has signal" in result.text
     assert "above NNLS's range [0, 1]" in result.text
     assert "the volume explains only 0.0 % of the data's energy" in result.text
+    far = tmp_path / "far.zarr"
+    assert invoke("import", "tal", src, "-o", far, "--volume=-0.6,-0.3,6.0,0.2,0.3,6.8", "--voxel-size",
+                  "0.1").exit_code == 0
+    result = invoke("reconstruct", far, "-o", tmp_path / "w.zarr", "--max-iter", "2")
+    assert result.exit_code == 1 and "no path through the hidden-volume box lands in the data's time window" in \
+        result.text and "the data cover 24.1-26.5 ns" in result.text, result.output
 
 
 def test_info_of_an_import_does_not_claim_electrons(tmp_path):
