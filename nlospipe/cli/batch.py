@@ -74,7 +74,16 @@ def batch(
                 console.print(f"{name}: {result['stage']} {result['status']} ({result['seconds']:.1f} s)"
                               + (f": {result['message']}" if result["status"] == "failed" else ""), markup=False)
 
-        summary = run_batch(tasks, scheduler, workers, report)
+        try:
+            summary = run_batch(tasks, scheduler, workers, report)
+        except KeyboardInterrupt as exc:
+            from nlospipe.errors import Terminated
+
+            stopped = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+            console.print(f"[bold red]{stopped}[/]: the stages that finished are kept (each wrote its stamp); the "
+                          f"stage that was running left its previous output as it was. Run the same batch again to "
+                          f"continue")
+            raise typer.Exit(143 if isinstance(exc, Terminated) else 130) from None
     table = Table(title=f"nlospipe batch: {len(tasks)} captures on {summary['workers']} worker(s), "
                         f"{summary['seconds']:.1f} s")
     for column in ("capture", *plan["stages"], "seconds", "message"):

@@ -48,6 +48,13 @@ STAGES = ("prefactor", "reconstruct", "render", "evaluate")
 MANIFEST_KEYS = {"output_dir", "stages", "calibration", "cache_dir", "settings", "captures"}
 CAPTURE_KEYS = {"input", "name", "calibration", "truth"}
 
+OWNED_SETTINGS = {"output", "o", "overwrite", "cache_dir", "calibration", "truth", "json", "help"}
+"""Options batch sets itself (where each output goes, what it reads): a manifest setting of one of
+these would send a stage's output elsewhere, onto an existing store that ``--overwrite`` replaces."""
+
+PATH_SETTINGS = {"prefactor": {"geometry"}, "evaluate": {"against"}}
+"""Settings that name a file or store: read relative to the manifest's folder, like its other paths."""
+
 
 @dataclass
 class Step:
@@ -66,10 +73,13 @@ class CaptureTask:
     steps: list[Step] = field(default_factory=list)
 
 
-def _flags(settings: dict, stage: str) -> list[str]:
-    """``{max_iter: 30, heightfield: false}`` -> ``--max-iter 30 --no-heightfield``."""
+def _flags(settings: dict, stage: str, base: Path | None = None) -> list[str]:
+    """``{max_iter: 30, heightfield: false}`` -> ``--max-iter 30 --no-heightfield`` (path settings
+    resolved against ``base``, the manifest's folder)."""
     out = []
     for key, value in (settings or {}).items():
+        if base is not None and str(key).replace("-", "_") in PATH_SETTINGS.get(stage, ()) and isinstance(value, str):
+            value = str((base / Path(value).expanduser()).resolve())
         flag = "--" + str(key).replace("_", "-")
         if isinstance(value, bool):
             out.append(flag if value else "--no-" + flag[2:])
@@ -91,35 +101,68 @@ def load_manifest(path: str | Path) -> tuple[list[CaptureTask], dict]:
     if unknown:
         raise SettingsError(f"manifest {str(path)!r}: unknown key(s) {sorted(unknown)}; known: {sorted(MANIFEST_KEYS)}")
     base = path.parent
-    resolve = lambda p: (base / p).resolve() if p is not None else None  # noqa: E731
-    stages = list(manifest.get("stages", ["prefactor", "reconstruct", "render"]))
+    for key in ("output_dir", "cache_dir", "calibration"):
+        _need(manifest, key, str, "a path (a string)")
+    resolve = lambda p: (base / Path(p).expanduser()).resolve() if p is not None else None  # noqa: E731
+    stages = _need(manifest, "stages", list, "a list of stage names", ["prefactor", "reconstruct", "render"])
     bad = [s for s in stages if s not in STAGES]
     if bad or not stages:
         raise SettingsError(f"manifest stages {bad or stages}: choose from {', '.join(STAGES)}")
+    if len(set(stages)) != len(stages):
+        raise SettingsError(f"manifest stages {stages}: a stage is listed twice")
     stages = [s for s in STAGES if s in stages]
-    settings = manifest.get("settings", {})
+    settings = _need(manifest, "settings", dict, "a table of [settings.STAGE] tables", {})
     if set(settings) - set(STAGES):
         raise SettingsError(f"manifest [settings]: unknown stage(s) {sorted(set(settings) - set(STAGES))}")
+    for stage, table in settings.items():
+        if not isinstance(table, dict):
+            raise SettingsError(f"manifest [settings] {stage}: give a table, [settings.{stage}], of its options")
+        if stage not in stages:
+            raise SettingsError(f"manifest [settings.{stage}]: the stage is not in stages {stages}, so its settings "
+                                f"would be ignored; list it or remove the table")
+        for key in table:
+            if str(key).replace("-", "_") in OWNED_SETTINGS:
+                raise SettingsError(f"manifest [settings.{stage}] {key}: batch sets this itself (outputs go to "
+                                    f"output_dir/<name>/, inputs come from [[captures]] and the manifest's top keys)")
     out_dir = resolve(manifest.get("output_dir", "batch"))
     cache_dir = resolve(manifest.get("cache_dir")) or out_dir / "operators"
-    captures = manifest.get("captures") or []
+    captures = _need(manifest, "captures", list, "a list of [[captures]] tables", [])
     if not captures:
         raise SettingsError(f"manifest {str(path)!r} names no [[captures]]")
     tasks, names = [], set()
     for i, entry in enumerate(captures):
-        if set(entry) - CAPTURE_KEYS or "input" not in entry:
-            raise SettingsError(f"manifest capture {i + 1}: needs 'input' and may have {sorted(CAPTURE_KEYS)}")
+        if not isinstance(entry, dict):
+            raise SettingsError(f"manifest capture {i + 1}: give a [[captures]] table with 'input'")
+        extra = sorted(set(entry) - CAPTURE_KEYS)
+        if extra or "input" not in entry:
+            what = f"unknown key(s) {extra}" if extra else "no 'input'"
+            raise SettingsError(f"manifest capture {i + 1}: {what}; a capture has 'input' and may have "
+                                f"{sorted(CAPTURE_KEYS - {'input'})}")
+        for key in CAPTURE_KEYS:
+            _need(entry, key, str, "a string", label=f"capture {i + 1}")
         source = resolve(entry["input"])
         if not source.exists():
             raise SettingsError(f"manifest capture {i + 1}: input {str(source)!r} does not exist")
         name = entry.get("name") or source.stem
+        if name in (".", "..") or "/" in name or "\\" in name:
+            raise SettingsError(f"manifest capture {i + 1}: name {name!r} must be a plain folder name (no '/' or "
+                                f"'..'): its outputs go to output_dir/<name>/")
         if name in names:
             raise SettingsError(f"manifest: two captures are named {name!r}; give each a distinct 'name'")
         names.add(name)
         calibration = resolve(entry.get("calibration") or manifest.get("calibration"))
         truth = resolve(entry.get("truth")) or source
-        tasks.append(_plan(name, source, calibration, truth, stages, settings, out_dir / name, cache_dir))
+        tasks.append(_plan(name, source, calibration, truth, stages, settings, out_dir / name, cache_dir, base))
     return tasks, {"output_dir": str(out_dir), "cache_dir": str(cache_dir), "stages": stages}
+
+
+def _need(table: dict, key: str, kind: type, what: str, default=None, label: str = "manifest"):
+    """``table[key]`` (``default`` when absent), refused unless it is a ``kind``."""
+    value = table.get(key, default)
+    if value is not None and not isinstance(value, kind):
+        raise SettingsError(f"{label if label == 'manifest' else 'manifest ' + label}: {key} = {value!r} must be "
+                            f"{what}")
+    return value
 
 
 def _kind(path: Path) -> str:
@@ -128,7 +171,8 @@ def _kind(path: Path) -> str:
     return open_store(path, ("capture", "transient")).kind
 
 
-def _plan(name, source, calibration, truth, stages, settings, folder: Path, cache_dir: Path) -> CaptureTask:
+def _plan(name, source, calibration, truth, stages, settings, folder: Path, cache_dir: Path,
+          base: Path | None = None) -> CaptureTask:
     task = CaptureTask(name)
     kind = _kind(source)
     current = source
@@ -137,7 +181,7 @@ def _plan(name, source, calibration, truth, stages, settings, folder: Path, cach
             raise SettingsError(f"capture {name!r}: prefactor needs a calibration (manifest 'calibration')")
         out = folder / "transient.zarr"
         task.steps.append(Step("prefactor", ["prefactor", str(current), "--calibration", str(calibration), "-o", str(out),
-                                             "--overwrite", *_flags(settings.get("prefactor"), "prefactor")],
+                                             "--overwrite", *_flags(settings.get("prefactor"), "prefactor", base)],
                                out, [current, calibration]))
         current, kind = out, "transient"
     volume = folder / "volume.zarr"
@@ -148,15 +192,19 @@ def _plan(name, source, calibration, truth, stages, settings, folder: Path, cach
         reads = [current] + ([calibration] if kind == "capture" else [])
         task.steps.append(Step("reconstruct", ["reconstruct", str(current), *extra, "-o", str(volume), "--overwrite",
                                                "--cache-dir", str(cache_dir),
-                                               *_flags(settings.get("reconstruct"), "reconstruct")], volume, reads))
+                                               *_flags(settings.get("reconstruct"), "reconstruct", base)], volume, reads))
+    if "reconstruct" not in stages and ("render" in stages or "evaluate" in stages) and not volume.exists():
+        raise SettingsError(f"capture {name!r}: {' and '.join(s for s in ('render', 'evaluate') if s in stages)} "
+                            f"read(s) {str(volume)!r}, which does not exist and which no listed stage writes; "
+                            f"add reconstruct to stages")
     if "render" in stages:
         figures = folder / "figures"
         task.steps.append(Step("render", ["render", str(volume), "-o", str(figures), "--overwrite",
-                                          *_flags(settings.get("render"), "render")], figures, [volume]))
+                                          *_flags(settings.get("render"), "render", base)], figures, [volume]))
     if "evaluate" in stages:
         metrics = folder / "metrics.json"
         task.steps.append(Step("evaluate", ["evaluate", str(volume), "--truth", str(truth), "--json",
-                                            *_flags(settings.get("evaluate"), "evaluate")], metrics, [volume, truth],
+                                            *_flags(settings.get("evaluate"), "evaluate", base)], metrics, [volume, truth],
                                stdout_to=metrics))
     return task
 
@@ -262,6 +310,12 @@ def run_batch(tasks: list[CaptureTask], scheduler: str | None = None, workers: i
         order = {stage: i for i, stage in enumerate(STAGES)}
         for name in results:
             results[name].sort(key=lambda r: order[r["stage"]])
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: stop the cluster without a page of its workers' tracebacks
+        import logging
+
+        for name in ("distributed", "tornado", "asyncio"):
+            logging.getLogger(name).setLevel(logging.CRITICAL)
+        raise
     finally:
         client.close()
         if cluster is not None:

@@ -89,7 +89,21 @@ def test_manifest_mistakes_are_refused_with_their_key(folder):
                           ("stages = ['paint']\n[[captures]]\ninput = 'letters.zarr'", "choose from"),
                           ("[[captures]]\ninput = 'nowhere.zarr'", "does not exist"),
                           ("calibration = 'cal.zarr'\n[[captures]]\ninput = 'letters.zarr'\n[[captures]]\ninput = 'letters.zarr'", "two captures"),
-                          ("", "names no [[captures]]")):
+                          ("", "names no [[captures]]"),
+                          # batch's own options: an 'output' here sent a volume onto an existing store
+                          ("stages = ['reconstruct']\n[settings.reconstruct]\noutput = 'other.zarr'\n[[captures]]\n"
+                           "input = 'letters.zarr'", "output: batch sets this itself"),
+                          ("output_dir = 3\n[[captures]]\ninput = 'letters.zarr'", "output_dir = 3 must be a path"),
+                          ("stages = 'reconstruct'\n[[captures]]\ninput = 'letters.zarr'", "must be a list of stage"),
+                          ("stages = ['reconstruct', 'reconstruct']\n[[captures]]\ninput = 'letters.zarr'",
+                           "a stage is listed twice"),
+                          ("[settings]\nreconstruct = 5\n[[captures]]\ninput = 'letters.zarr'", "give a table"),
+                          ("stages = ['reconstruct']\n[settings.render]\nthreshold = 0.2\n[[captures]]\n"
+                           "input = 'letters.zarr'", "the stage is not in stages"),
+                          ("captures = 'x'", "must be a list of [[captures]]"),
+                          ("[[captures]]\ninput = 'letters.zarr'\ntruht = 'x'", "'truht']; a capture has 'input'"),
+                          ("[[captures]]\ninput = 'letters.zarr'\nname = '../../escape'", "must be a plain folder name"),
+                          ("[[captures]]\ninput = 'letters.zarr'\ncalibration = 5", "calibration = 5 must be a string")):
         path = folder / "bad.toml"
         path.write_text(text)
         with pytest.raises(SettingsError, match=message.replace("[", r"\[")):
@@ -111,3 +125,15 @@ def test_a_setting_the_stage_does_not_take_is_refused_before_any_stage_runs(fold
         assert result.exit_code == 1, result.output
         assert message in " ".join(result.output.split()), result.output
         assert not (folder / "late").exists()
+
+
+def test_path_settings_are_read_relative_to_the_manifest(folder, tmp_path, monkeypatch):
+    """evaluate's --against (a path in [settings.evaluate]) is resolved against the manifest's
+    folder, as the manifest's other paths are, whatever the shell's folder."""
+    path = folder / "against.toml"
+    path.write_text('stages = ["reconstruct", "evaluate"]\ncalibration = "cal.zarr"\n'
+                    '[settings.evaluate]\nagainst = "out/letters/volume.zarr"\n[[captures]]\ninput = "letters.zarr"\n')
+    monkeypatch.chdir(tmp_path)
+    tasks, _ = load_manifest(path)
+    args = next(step.args for step in tasks[0].steps if step.stage == "evaluate")
+    assert args[args.index("--against") + 1] == str((folder / "out" / "letters" / "volume.zarr").resolve())
