@@ -214,6 +214,23 @@ def scene_name(scene_info: str | None) -> str | None:
     return None
 
 
+def exported_by_nlospipe(path: str | Path) -> bool:
+    """Whether ``path`` is an HDF5 file that ``nlospipe export tal`` wrote (its ``scene_info`` has
+    a top-level ``exported_by: "nlospipe ..."`` line): the only kind of file ``--overwrite`` replaces."""
+    import h5py
+
+    try:
+        with h5py.File(str(path), "r") as f:
+            text = _text(f["scene_info"]) if "scene_info" in f else None
+    except (OSError, KeyError, ValueError):
+        return False
+    for line in (text or "").splitlines():
+        key, sep, value = line.partition(":")
+        if sep and key == "exported_by" and value.strip().strip("'\"").startswith("nlospipe"):
+            return True
+    return False
+
+
 def read_tal(path: str | Path) -> TalCapture:
     """Read a single-spot, non-confocal y-tal capture; every refusal is an :class:`NlosError` naming the problem.
 

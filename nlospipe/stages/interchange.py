@@ -46,7 +46,7 @@ import numpy as np
 
 from nlospipe import __version__
 from nlospipe.errors import NlosError, SettingsError
-from nlospipe.formats.tal import TalCapture, read_tal, scene_name, write_tal
+from nlospipe.formats.tal import TalCapture, exported_by_nlospipe, read_tal, scene_name, write_tal
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.rig.config import LaserSettings, Rig, rig_from_dict
 from nlospipe.rig.geometry import camera_axes, laser_spot_normal, volume_grid
@@ -528,6 +528,14 @@ def export_tal(store_path: str | Path, output: str | Path, overwrite: bool = Fal
         from nlospipe.errors import OutputExistsError
 
         raise OutputExistsError(f"output {str(output)!r} already exists; pass --overwrite to replace it")
+    source = store.metadata.get("source_file")
+    if source and output.exists() and output.resolve() == Path(source).resolve():
+        raise NlosError(f"output {str(output)!r} is the file {str(store.path)!r} was imported from; writing it would "
+                        f"replace the original render with a rebinned copy. Choose another -o")
+    if output.is_file() and not exported_by_nlospipe(output):
+        raise NlosError(f"output {str(output)!r} is not a file that nlospipe export wrote (its scene_info has no "
+                        f"'exported_by: nlospipe' line); --overwrite replaces only those. Remove it yourself or "
+                        f"choose another -o")
     rig = rig_from_dict(store.rig)
     s = rig.settings
     time_ns = store.array("time_ns").astype(np.float64)

@@ -380,3 +380,24 @@ def test_help_states_the_units():
         assert phrase in text, phrase
     text = " ".join(runner.invoke(app, ["export", "tal", "--help"]).output.split())
     assert "metres of optical path" in text
+
+
+def test_export_overwrite_replaces_only_its_own_files(tmp_path):
+    """--overwrite replaces a file that export wrote, never the render the store was imported
+    from (a rebinned copy would take its place) nor any other file; both stay byte for byte."""
+    src, store = tal_file(tmp_path / "render.hdf5"), tmp_path / "t.zarr"
+    assert import_tal(src, store).exit_code == 0
+    original = src.read_bytes()
+    notes = tmp_path / "notes.txt"
+    notes.write_text("precious")
+    other = tal_file(tmp_path / "other.hdf5", seed=5)  # a tal file that nlospipe did not export
+    for target, message in ((src, "is the file"), (notes, "is not a file that nlospipe export wrote"),
+                            (other, "is not a file that nlospipe export wrote")):
+        before = target.read_bytes()
+        result = invoke("export", "tal", store, "-o", target, "--overwrite")
+        assert result.exit_code == 1 and message in result.text, result.output
+        assert target.read_bytes() == before
+    assert src.read_bytes() == original
+    mine = tmp_path / "mine.hdf5"
+    assert invoke("export", "tal", store, "-o", mine).exit_code == 0
+    assert invoke("export", "tal", store, "-o", mine, "--overwrite").exit_code == 0
