@@ -108,17 +108,39 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     moved = False
     try:
         maps = _write_figures(store, volume_path, grid, staging, threshold, relative)
+        _swap_in(staging, out, FILES)
         moved = True
-        for name in FILES:  # every file is complete: move them in (a folder replaces its namesake)
-            target = out / name
-            if target.is_dir():
-                shutil.rmtree(target)
-            (staging / name).replace(target)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
         if created and not moved:
             shutil.rmtree(out, ignore_errors=True)  # the folder this call made, still empty
     return [out / name for name in FILES], maps
+
+
+def _swap_in(staging: Path, out: Path, names) -> None:
+    """Move the complete files ``names`` from ``staging`` into ``out``, all or none: the old ones are
+    first renamed into a hidden folder of ``out``, then the new ones renamed in; any failure or
+    interrupt on the way puts every old file back (renames only, so the window is short), and the
+    old files go only once every new one is in place."""
+    backup = out / f".render-old-{uuid.uuid4().hex[:12]}"
+    backup.mkdir()
+    set_aside, placed = [], []
+    try:
+        for name in names:
+            if (out / name).exists():
+                (out / name).rename(backup / name)
+                set_aside.append(name)
+        for name in names:
+            (staging / name).rename(out / name)
+            placed.append(name)
+    except BaseException:
+        for name in placed:  # back out the new files, then restore the old ones
+            (out / name).rename(staging / name)
+        for name in set_aside:
+            (backup / name).rename(out / name)
+        shutil.rmtree(backup, ignore_errors=True)
+        raise
+    shutil.rmtree(backup, ignore_errors=True)
 
 
 def _write_figures(store, volume_path, grid: VoxelGrid, out: Path, threshold: float | None,

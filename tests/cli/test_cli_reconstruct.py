@@ -251,6 +251,35 @@ def test_an_interrupted_render_leaves_the_output_folder_as_it_was(stores, tmp_pa
             shutil.rmtree(elsewhere, ignore_errors=True)
 
 
+def test_an_interrupted_render_overwrite_keeps_every_old_figure(stores, tmp_path, monkeypatch):
+    """Ctrl-C while --overwrite moves the new figures in: the folder holds the old figures, every
+    one byte for byte, and no hidden folder (a walkthrough found three old and six new files)."""
+    import nlospipe.stages.render as render_module
+
+    folder, paths = stores
+    volume = tmp_path / "volume.zarr"
+    assert run("reconstruct", paths["transient"], "-o", volume, "--max-iter", "3", "--irl1-rounds", "1")[0] == 0
+    figures = tmp_path / "figures"
+    assert run("render", volume, "-o", figures, "--threshold", "0.05")[0] == 0
+    before = {p.relative_to(figures): p.read_bytes() for p in figures.rglob("*") if p.is_file()}
+    real_rename = Path.rename
+    calls = []
+
+    def rename_then_stop(self, target):
+        calls.append(self)
+        if len(calls) == len(render_module.FILES) + 4:  # the old ones set aside, four new ones moved in
+            raise KeyboardInterrupt
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", rename_then_stop)
+    code, _ = run("render", volume, "-o", figures, "--overwrite", "--threshold", "0.2")
+    monkeypatch.setattr(Path, "rename", real_rename)
+    assert code == 130 and len(calls) > len(render_module.FILES) + 4
+    after = {p.relative_to(figures): p.read_bytes() for p in figures.rglob("*") if p.is_file()}
+    assert after == before
+    assert sorted(p.name for p in figures.iterdir()) == sorted(render_module.FILES)
+
+
 class _Notes:
     """A progress sink that keeps the notes."""
 
