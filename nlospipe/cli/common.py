@@ -34,7 +34,7 @@ def user_errors(command):
             raise typer.Exit(1) from None
         except KeyboardInterrupt as exc:
             stopped = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
-            console.print(f"[bold red]{stopped}[/]: no output store was written")
+            console.print(f"[bold red]{stopped}[/]: no output was written (an existing one is as it was)")
             raise typer.Exit(143 if isinstance(exc, Terminated) else 130) from None
         except OSError as exc:  # a read or write the stage did not expect to fail (disk full, permissions)
             where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""

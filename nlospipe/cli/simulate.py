@@ -109,7 +109,7 @@ def calibration(
 def transient(
     rig: Path = typer.Option(..., "--rig", help=RIG_HELP),
     scene: str = typer.Option("letters", "--scene", help=SCENE_HELP),
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    seed: int = typer.Option(0, "--seed", help="random seed of the surface sampling (the transient is noise-free)"),
     samples_per_voxel: int = typer.Option(4, "--samples-per-voxel", help=SAMPLES_HELP),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),

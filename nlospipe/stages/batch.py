@@ -243,6 +243,10 @@ def _finished(step: Step) -> bool:
             return bool(open_store(step.output).record.get("complete"))
         except StoreError:
             return False
+    if step.stage == "render":  # a figures folder is complete when every figure is there
+        from nlospipe.stages.render import FILES
+
+        return all((step.output / name).exists() for name in FILES)
     return True
 
 

@@ -246,6 +246,13 @@ def now_utc() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
+def _program() -> str:
+    """The command's name as a user would type it: ``nlospipe`` also for ``python -m nlospipe``
+    (what batch runs), whose ``argv[0]`` is the package's ``__main__.py``."""
+    name = Path(sys.argv[0]).name
+    return "nlospipe" if name == "__main__.py" and Path(sys.argv[0]).parent.name == "nlospipe" else name
+
+
 def build_record(kind: str, *, rig: dict | None, settings: dict, inputs=(), metadata: dict | None = None,
                  complete: bool, checksum: str | None, array_checksums: dict[str, str] | None = None) -> dict:
     """A provenance record (see the module docstring), checked to be plain JSON."""
@@ -255,7 +262,7 @@ def build_record(kind: str, *, rig: dict | None, settings: dict, inputs=(), meta
         "id": str(uuid.uuid4()),
         "created": now_utc(),
         "package_version": __version__,
-        "command": shlex.join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+        "command": shlex.join([_program(), *sys.argv[1:]]),
         "complete": complete,
         "rig": jsonable(rig),
         "settings": jsonable(settings),
@@ -290,8 +297,8 @@ def create_store(path: str | Path, kind: str, *, rig: dict | None, settings: dic
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
     tmp = path.with_name(f"{path.name}.tmp-{uuid.uuid4().hex[:12]}")
-    writer = StoreWriter(tmp, kind, dict(extra_specs or {}))
     try:
+        writer = StoreWriter(tmp, kind, dict(extra_specs or {}))  # inside: an interrupt here leaves no folder
         yield writer
         missing = sorted(set(KINDS[kind]) - writer.written)
         if missing:

@@ -137,3 +137,19 @@ def test_path_settings_are_read_relative_to_the_manifest(folder, tmp_path, monke
     tasks, _ = load_manifest(path)
     args = next(step.args for step in tasks[0].steps if step.stage == "evaluate")
     assert args[args.index("--against") + 1] == str((folder / "out" / "letters" / "volume.zarr").resolve())
+
+
+def test_a_figures_folder_missing_a_figure_is_not_finished(tmp_path):
+    """A rerun renders again when a figure was deleted since (it skipped render and left it missing)."""
+    from nlospipe.stages.batch import Step, _finished, _stamp
+    from nlospipe.stages.render import FILES
+
+    figures = tmp_path / "figures"
+    figures.mkdir()
+    for name in FILES:
+        (figures / name).write_text("a figure")
+    step = Step("render", ["render", "volume.zarr", "-o", str(figures)], figures, [])
+    _stamp(step).write_text(json.dumps({"args": step.args, "input_ids": []}))
+    assert _finished(step)
+    (figures / "depth_peak.tif").unlink()
+    assert not _finished(step)

@@ -112,6 +112,10 @@ def test_command_is_recorded_shell_quoted(tmp_path, monkeypatch):
     command = open_store(tmp_path / "v.zarr").record["command"]
     assert command == "nlospipe simulate capture --rig 'my rigs/paper'\"'\"'s.toml' -o 'a;b.zarr'"
     assert shlex.split(command) == ["nlospipe", *argv[1:]]          # pastes back into a shell unchanged
+    # python -m nlospipe (what batch's workers run) is recorded as the command a user would type
+    monkeypatch.setattr(sys, "argv", ["/opt/app/nlospipe/__main__.py", "render", "v.zarr", "-o", "figs"])
+    write(tmp_path / "w.zarr", "volume")
+    assert open_store(tmp_path / "w.zarr").record["command"] == "nlospipe render v.zarr -o figs"
 
 
 def test_every_store_gets_a_new_id_and_content_checksum_depends_on_content(tmp_path):
@@ -203,6 +207,24 @@ def test_keyboard_interrupt_also_cleans_up(tmp_path):
         with create_store(path, "volume", rig=None, settings={}) as out:
             out.put("objective", np.ones(3))
             raise KeyboardInterrupt
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_interrupt_while_the_temporary_folder_is_laid_out_leaves_nothing(tmp_path, monkeypatch):
+    """SIGTERM or Ctrl-C while zarr creates the temporary folder (before any array): no
+    ``.tmp-`` folder is left beside the output (a walkthrough found 13 MB ones, now and then)."""
+    import nlospipe.stores.store as store_module
+
+    real_init = store_module.StoreWriter.__init__
+
+    def init_then_stop(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(store_module.StoreWriter, "__init__", init_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        with create_store(tmp_path / "out.zarr", "calibration", rig=None, settings={}):
+            pass
     assert list(tmp_path.iterdir()) == []
 
 
