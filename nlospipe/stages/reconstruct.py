@@ -364,6 +364,10 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             finite_values = values[np.isfinite(values)]
             peak = float(np.abs(finite_values).max()) if finite_values.size else 0.0
             negative = finite_values < -NEGATIVE_RELATIVE * peak
+            if finite_values.size and not np.any(finite_values > 0):
+                raise NlosError(f"the transient {str(input_path)!r} has no positive sample (down to "
+                                f"{finite_values.min():.3g}): light is never negative, so its sign looks flipped; "
+                                f"check how the file was made")
             if negative.mean() > NEGATIVE_SHARE:
                 progress.note(f"warning: {100 * negative.mean():.2g} % of the samples of {str(input_path)!r} are "
                               f"negative (down to {finite_values.min() / peak:.2g} of the peak); a transient of "

@@ -371,6 +371,10 @@ def test_negative_samples_of_an_import_are_warned_about(tmp_path):
     assert import_tal(clean, tmp_path / "u.zarr").exit_code == 0
     assert "are negative" not in invoke("reconstruct", tmp_path / "u.zarr", "-o", tmp_path / "w.zarr",
                                         "--max-iter", "2").text
+    flipped = tal_file(tmp_path / "c.hdf5", H=-np.abs(h))  # every sample negative: the sign is flipped
+    assert import_tal(flipped, tmp_path / "f.zarr").exit_code == 0
+    result = invoke("reconstruct", tmp_path / "f.zarr", "-o", tmp_path / "x.zarr", "--max-iter", "2")
+    assert result.exit_code == 1 and "has no positive sample" in result.text and "sign looks flipped" in result.text
 
 
 def test_help_states_the_units():
