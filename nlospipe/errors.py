@@ -20,3 +20,16 @@ class OutputExistsError(StoreError):
 class Terminated(KeyboardInterrupt):
     """SIGTERM, raised where the process is (``nlospipe.cli.main`` installs the handler) so that a
     command stops as cleanly as on Ctrl-C: a KeyboardInterrupt to every ``except``/``finally``."""
+
+
+PARENT_PID_VARIABLE = "NLOSPIPE_PARENT_PID"
+"""Environment variable: the process id whose death should stop this command as SIGTERM does
+(batch sets it for each stage it runs; Linux only, ``nlospipe.cli.main``)."""
+
+
+def default_sigterm() -> None:
+    """Restore SIGTERM's default action (a pool initializer: forked helpers of a command that turns
+    SIGTERM into :class:`Terminated` must still die at once when their pool terminates them)."""
+    import signal
+
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)

@@ -59,12 +59,21 @@ def main() -> None:
     """Console-script entry point. SIGTERM (``timeout``, ``kill``, a batch scheduler stopping a
     worker) is turned into the same clean stop as Ctrl-C: partial stores stay resumable and marked,
     temporary folders and locks go, and the command exits with 143 (Ctrl-C: 130)."""
+    import os
     import signal
+    import sys
 
-    from nlospipe.errors import Terminated
+    from nlospipe.errors import PARENT_PID_VARIABLE, Terminated
 
     def terminate(signum, frame):
         raise Terminated()
 
     signal.signal(signal.SIGTERM, terminate)
+    parent = os.environ.get(PARENT_PID_VARIABLE)
+    if parent and sys.platform.startswith("linux"):  # SIGTERM when the parent (a batch worker) dies
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+        if parent.isdigit() and os.getppid() != int(parent):  # it died before prctl took effect
+            raise SystemExit(143)
     app()

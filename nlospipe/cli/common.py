@@ -34,7 +34,8 @@ def user_errors(command):
             raise typer.Exit(1) from None
         except KeyboardInterrupt as exc:
             stopped = "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
-            console.print(f"[bold red]{stopped}[/]: no output was written (an existing one is as it was)")
+            console.print(f"[bold red]{stopped}[/]: outputs are replaced only when complete, so each is either "
+                          f"complete or as it was before")
             raise typer.Exit(143 if isinstance(exc, Terminated) else 130) from None
         except OSError as exc:  # a read or write the stage did not expect to fail (disk full, permissions)
             where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
@@ -61,7 +62,7 @@ def load_rig_option(path: Path):
     from nlospipe.rig.config import load_rig, rig_from_dict
 
     if Path(path).is_dir():
-        from nlospipe.errors import NlosError, Terminated
+        from nlospipe.errors import NlosError
         from nlospipe.stores.store import open_store
 
         store = open_store(path, allow_partial=True)  # a partial capture's rig was recorded when it began

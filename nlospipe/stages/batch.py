@@ -40,7 +40,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from nlospipe.errors import SettingsError
+from nlospipe.errors import PARENT_PID_VARIABLE, SettingsError
 
 STAGES = ("prefactor", "reconstruct", "render", "evaluate")
 """The stages a manifest may name, in the order they run."""
@@ -52,7 +52,7 @@ OWNED_SETTINGS = {"output", "o", "overwrite", "cache_dir", "calibration", "truth
 """Options batch sets itself (where each output goes, what it reads): a manifest setting of one of
 these would send a stage's output elsewhere, onto an existing store that ``--overwrite`` replaces."""
 
-PATH_SETTINGS = {"prefactor": {"geometry"}, "evaluate": {"against"}}
+PATH_SETTINGS = {"evaluate": {"against"}}
 """Settings that name a file or store: read relative to the manifest's folder, like its other paths."""
 
 
@@ -144,6 +144,9 @@ def load_manifest(path: str | Path) -> tuple[list[CaptureTask], dict]:
         if not source.exists():
             raise SettingsError(f"manifest capture {i + 1}: input {str(source)!r} does not exist")
         name = entry.get("name") or source.stem
+        if name == "operators" and manifest.get("cache_dir") is None:
+            raise SettingsError(f"manifest capture {i + 1}: name 'operators' is the default operator cache's folder "
+                                f"(output_dir/operators); give the capture another name, or set cache_dir")
         if name in (".", "..") or "/" in name or "\\" in name:
             raise SettingsError(f"manifest capture {i + 1}: name {name!r} must be a plain folder name (no '/' or "
                                 f"'..'): its outputs go to output_dir/<name>/")
@@ -267,7 +270,13 @@ def _run_step(step: Step, upstream) -> dict:
         return {"stage": step.stage, "status": "skipped", "seconds": 0.0, "message": "unchanged since the last run"}
     step.output.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    done = subprocess.run([sys.executable, "-m", "nlospipe", *step.args], capture_output=True, text=True)
+    import os
+
+    # the stage stops (as on SIGTERM) if its worker dies: a batch stopped by a signal to its own
+    # process alone would otherwise leave the stage running, holding locks (nlospipe.cli.main)
+    environment = os.environ | {PARENT_PID_VARIABLE: str(os.getpid())}
+    done = subprocess.run([sys.executable, "-m", "nlospipe", *step.args], capture_output=True, text=True,
+                          env=environment)
     seconds = time.perf_counter() - t0
     if done.returncode != 0:
         text = (done.stdout + done.stderr).strip().splitlines()

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nlospipe.errors import SettingsError
+from nlospipe.errors import SettingsError, default_sigterm
 from nlospipe.progress import QUIET
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -365,7 +365,7 @@ def run_bench(workload: str, out_dir: str | Path, configs=CONFIGS, scenes=None, 
                 write_capture(rig, SceneSettings(scene, spec.frames, 0), capture)
             result.simulate_s[scene] = time.perf_counter() - t
             for config in configs:
-                with context.Pool(1) as pool:
+                with context.Pool(1, initializer=default_sigterm) as pool:
                     row = pool.apply(_child, ((config, str(capture), str(calibration), str(out), spec.voxel_size_m,
                                                spec.pixel_bin),))
                 row["scene"] = scene

@@ -37,9 +37,6 @@ from nlospipe.transport import correlation_fit as cf
 DEFAULT_PATCH_PX = 8
 """Side of the default calibration patch at the image centre (the simulator's)."""
 
-"""Rig sections a calibration capture and the ``--rig`` file must agree on."""
-
-
 @dataclass(frozen=True)
 class CalibrateSettings:
     """Settings of ``nlospipe calibrate``.

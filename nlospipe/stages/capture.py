@@ -692,12 +692,12 @@ def preflight(rig: Rig, settings: CaptureSettings, output: str | Path, *, resume
     kind = "calibration_capture" if settings.calibration else "capture"
     target = write_target(output, resume=resume, overwrite=overwrite)
     state = "partial" if (resume and target != output) else output_state(output)
+    if state != "absent" and not resume:
+        check_output_path(output, True, kind=kind)  # a store of another kind, or a foreign folder, is refused
     if state != "absent" and not (resume or overwrite):
         hint = "continue it with --resume or replace it with --overwrite" if state == "partial" else \
             "pass --overwrite to replace it"
         raise OutputExistsError(f"output {str(output)!r} already exists ({state}); {hint}")
-    if overwrite and not resume and state != "absent":
-        check_output_path(output, overwrite, kind=kind)  # not a store of another kind, nor a foreign folder
     if resume and state != "absent":
         resumed = target if target != output else output
         previous = open_store(resumed, kind, allow_partial=True)
@@ -781,14 +781,15 @@ def run_capture(rig: Rig, settings: CaptureSettings, output: str | Path, devices
         bench = devices.bench.report() if devices.bench is not None else None
         writer.update_metadata(sessions=sessions, **({"emulator": bench} if bench else {}))
         store = writer.finalize()
-        if not settings.calibration:  # a sweep's saturated rows are calibrate's to reject
-            note = saturation_note(store.array("saturated"), store.array("valid"))
-            if note:
-                progress.note(note)
         path = store.path
         if target != output:  # the replaced store goes only now, with the new one complete
             swap_into_place(target, output)
             path = output
+        if not settings.calibration:  # a sweep's saturated rows are calibrate's to reject
+            final = open_store(path, kind, verify=False)
+            note = saturation_note(final.array("saturated"), final.array("valid"))
+            if note:
+                progress.note(note)
         return CaptureResult(path, True, len(done), len(done), written, devices.retries - retries0,
                              time.perf_counter() - t0, plan.hardware_seconds(written))
     except KeyboardInterrupt as exc:

@@ -22,14 +22,16 @@ Images are (y, x) with y up (row 0 at the top is the largest y), x to the right,
 from the wall looking into the hidden volume.
 
 All files are written into a hidden folder inside the output first and moved into place once
-every one is complete, so a ``render`` interrupted while it computes leaves the output folder as
-it was (one stopped during the last moves may have replaced some files and not others). The
-output may not be an nlospipe store (figures written into one would damage it).
+every one is complete, then swapped in all together (:func:`nlospipe.stores.file_set.swap_in_files`, with Ctrl-C and SIGTERM
+held back during the renames), so an interrupted ``render`` leaves the output folder with every
+old figure or every new one. Hidden folders a killed render left (``.render-*``) are removed by
+the next. The output may not be an nlospipe store (figures written into one would damage it).
 """
 
 from __future__ import annotations
 
 import shutil
+import time
 import uuid
 from pathlib import Path
 
@@ -38,6 +40,7 @@ import numpy as np
 from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.grid import VoxelGrid
 from nlospipe.stages.surface import SurfaceMaps, surface_maps, volume_detection
+from nlospipe.stores.file_set import signals_held, swap_in_files
 from nlospipe.stores.store import holds_store_record, open_store
 
 FILES = ("depth_peak.tif", "depth_expected.tif", "albedo.tif", "confidence.tif", "depth_peak.png",
@@ -103,44 +106,24 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
         raise OutputExistsError(f"{str(out)!r} already holds {', '.join(existing)}; pass --overwrite to replace them")
     created = not out.exists()
     out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".render-*"):  # left by a render that was killed (kill -9), an hour or more ago
+        if time.time() - stale.stat().st_mtime > 3600:
+            shutil.rmtree(stale, ignore_errors=True)
     staging = out / f".render-{uuid.uuid4().hex[:12]}"  # inside the output: the moves stay on its filesystem
     staging.mkdir()
+    backup = out / f".render-old-{uuid.uuid4().hex[:12]}"
     moved = False
     try:
         maps = _write_figures(store, volume_path, grid, staging, threshold, relative)
-        _swap_in(staging, out, FILES)
-        moved = True
+        with signals_held():  # a Ctrl-C now is delivered once the folder holds one whole set
+            swap_in_files(staging, backup, out, FILES)
+            moved = True
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+        shutil.rmtree(backup, ignore_errors=True)
         if created and not moved:
             shutil.rmtree(out, ignore_errors=True)  # the folder this call made, still empty
     return [out / name for name in FILES], maps
-
-
-def _swap_in(staging: Path, out: Path, names) -> None:
-    """Move the complete files ``names`` from ``staging`` into ``out``, all or none: the old ones are
-    first renamed into a hidden folder of ``out``, then the new ones renamed in; any failure or
-    interrupt on the way puts every old file back (renames only, so the window is short), and the
-    old files go only once every new one is in place."""
-    backup = out / f".render-old-{uuid.uuid4().hex[:12]}"
-    backup.mkdir()
-    set_aside, placed = [], []
-    try:
-        for name in names:
-            if (out / name).exists():
-                (out / name).rename(backup / name)
-                set_aside.append(name)
-        for name in names:
-            (staging / name).rename(out / name)
-            placed.append(name)
-    except BaseException:
-        for name in placed:  # back out the new files, then restore the old ones
-            (out / name).rename(staging / name)
-        for name in set_aside:
-            (backup / name).rename(out / name)
-        shutil.rmtree(backup, ignore_errors=True)
-        raise
-    shutil.rmtree(backup, ignore_errors=True)
 
 
 def _write_figures(store, volume_path, grid: VoxelGrid, out: Path, threshold: float | None,

@@ -11,6 +11,8 @@ the spot is inside the view, ``geometry.toml`` for ``nlospipe calibrate --geomet
 
 from __future__ import annotations
 
+import shutil
+import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +20,7 @@ import numpy as np
 
 from nlospipe.errors import NlosError, OutputExistsError
 from nlospipe.rig.config import Rig
+from nlospipe.stores.file_set import signals_held, swap_in_files
 
 MIN_DOT_PX = 2.5
 """Smallest dot diameter in pixels that the detector handles."""
@@ -57,12 +60,10 @@ def true_camera(rig: Rig, seed: int, perturb: bool = True):
 
 def write_target_images(rig: Rig, folder: str | Path, settings: TargetImageSettings = TargetImageSettings(),
                         overwrite: bool = False) -> dict:
-    """Render the images and write them with ``geometry.toml`` and ``truth.npz``; returns file paths."""
-    import tifffile
-
-    from nlospipe.rig.camera_model import plane_wall_map
+    """Render the images and write them with ``geometry.toml`` and ``truth.npz``; returns file paths.
+    The files are written into a hidden folder first and swapped in all together
+    (:mod:`nlospipe.stores.file_set`), so an interrupted run leaves ``folder`` as it was."""
     from nlospipe.rig.targets import DotGrid, Placement
-    from nlospipe.simulator.targets import render_dot_grid, render_spot, view_placements
 
     folder = Path(folder)
     if folder.exists() and any(folder.iterdir()) and not overwrite:
@@ -92,15 +93,45 @@ def write_target_images(rig: Rig, folder: str | Path, settings: TargetImageSetti
     origin = centre - 0.5 * (settings.cols - 1) * spacing * col_axis - 0.5 * (settings.rows - 1) * spacing * row_axis
     placement = Placement.make(origin, col_axis, row_axis)
     camera = true_camera(rig, settings.seed, settings.perturb)
+    created = not folder.exists()
     folder.mkdir(parents=True, exist_ok=True)
+    staging = folder / f".target-{uuid.uuid4().hex[:12]}"  # written whole, then swapped in (stores.file_set)
+    staging.mkdir()
+    try:
+        files, names = _write_images(staging, folder, rig, settings, camera, grid, placement, footprint, origin,
+                                     col_axis, row_axis, spacing, radius)
+        with signals_held():
+            swap_in_files(staging, folder / f".target-old-{uuid.uuid4().hex[:12]}", folder, names)
+            created = False
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+        for old in folder.glob(".target-old-*"):
+            shutil.rmtree(old, ignore_errors=True)
+        if created:
+            shutil.rmtree(folder, ignore_errors=True)  # the folder this call made, still empty
+    return files
+
+
+def _write_images(staging: Path, folder: Path, rig: Rig, settings, camera, grid, placement, footprint, origin,
+                  col_axis, row_axis, spacing, radius) -> tuple[dict, list[str]]:
+    """Write the images, ``truth.npz`` and ``geometry.toml`` into ``staging``; returns the paths they
+    will have in ``folder`` and their names."""
+    import tifffile
+
+    from nlospipe.rig.camera_model import plane_wall_map
+    from nlospipe.simulator.targets import render_dot_grid, render_spot, view_placements
+
+    wall = rig.settings.wall
+    cam = rig.settings.camera
+    normal = np.asarray(wall.normal, float) / np.linalg.norm(wall.normal)
     files = {}
     wall_image = render_dot_grid(camera, grid, placement, noise=settings.noise, seed=settings.seed)
-    tifffile.imwrite(folder / "wall.tif", wall_image)
+    tifffile.imwrite(staging / "wall.tif", wall_image)
     files["wall"] = folder / "wall.tif"
     views = []
     for k, pose in enumerate(view_placements(placement, grid, camera.centre, settings.views, settings.seed)):
         image = render_dot_grid(camera, grid, pose, noise=settings.noise, seed=settings.seed + 1 + k)
-        tifffile.imwrite(folder / f"view_{k}.tif", image)
+        tifffile.imwrite(staging / f"view_{k}.tif", image)
         views.append(f"view_{k}.tif")
     spot = np.asarray(settings.spot if settings.spot is not None else rig.settings.laser.spot, float)
     uv = camera.project(spot)
@@ -108,10 +139,10 @@ def write_target_images(rig: Rig, folder: str | Path, settings: TargetImageSetti
     if spot_in_view:
         image = render_spot(camera, spot, wall.origin, normal, sigma_m=max(0.01, footprint), noise=settings.noise / 10,
                             seed=settings.seed + 100)
-        tifffile.imwrite(folder / "spot.tif", image)
+        tifffile.imwrite(staging / "spot.tif", image)
         files["spot"] = folder / "spot.tif"
     true_points, true_normals = plane_wall_map(camera, wall.origin, normal)
-    np.savez(folder / "truth.npz", points=true_points, normals=true_normals, focal_px=camera.focal_px,
+    np.savez(staging / "truth.npz", points=true_points, normals=true_normals, focal_px=camera.focal_px,
              principal_px=np.asarray(camera.principal_px), rotation=camera.rotation, centre=camera.centre, spot=spot)
     files["truth"] = folder / "truth.npz"
 
@@ -129,8 +160,9 @@ def write_target_images(rig: Rig, folder: str | Path, settings: TargetImageSetti
         lines.append('spot = "spot.tif"')
     else:
         lines += ["", "[measured]", f"laser_spot = {vec(spot)}   # outside the camera's view: give it measured"]
-    (folder / "geometry.toml").write_text("\n".join(lines) + "\n")
+    (staging / "geometry.toml").write_text("\n".join(lines) + "\n")
     files["geometry"] = folder / "geometry.toml"
     files["spot_in_view"] = spot_in_view
     files["views"] = len(views)
-    return files
+    names = ["wall.tif", *views, *(["spot.tif"] if spot_in_view else []), "truth.npz", "geometry.toml"]
+    return files, names

@@ -39,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nlospipe.errors import NlosError, SettingsError
+from nlospipe.errors import NlosError, SettingsError, default_sigterm
 from nlospipe.progress import QUIET
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -191,7 +191,7 @@ def run_validation(out_dir: str | Path, configs=DEFAULT_CONFIGS, scenes=SCENES, 
             pmd = prepare_pmd(transient, out) if "pmd" in configs else None
             for config in configs:
                 source, calibration = (str(pmd[0]), str(pmd[1])) if config == "pmd" else (str(transient), None)
-                with context.Pool(1) as pool:
+                with context.Pool(1, initializer=default_sigterm) as pool:
                     row = pool.apply(_run_config, ((config, source, calibration),))
                 row["scene"] = scene
                 result.rows.append(row)

@@ -146,6 +146,11 @@ def check_output_path(path: str | Path, overwrite: bool, inputs=(), kind: str | 
         if _same_path(source_path, path):
             raise StoreError(f"output {str(path)!r} is this command's input {str(source_path)!r}; writing it would "
                              f"destroy the input. Choose another -o")
+    existing = _read_record(path) if kind is not None and path.is_dir() else None
+    if existing is not None and existing.get("kind") not in (None, kind):
+        raise StoreError(f"output {str(path)!r} holds a {existing.get('kind')} store, and this command writes a "
+                         f"{kind} store; --overwrite replaces a store of the same kind only. Remove it yourself "
+                         f"if it is no longer needed, or choose another -o")
     if path.exists() and not overwrite:
         raise OutputExistsError(f"output {str(path)!r} already exists; pass --overwrite to replace it")
     if path.exists() and not path.is_dir():
@@ -153,11 +158,6 @@ def check_output_path(path: str | Path, overwrite: bool, inputs=(), kind: str | 
     if path.exists() and any(path.iterdir()) and not holds_store_record(path):
         raise StoreError(f"output {str(path)!r} is a folder that is not an nlospipe store; --overwrite would delete "
                          f"what it holds, so it is refused. Remove the folder yourself or choose another -o")
-    existing = _read_record(path) if kind is not None and path.is_dir() else None
-    if existing is not None and existing.get("kind") not in (None, kind):
-        raise StoreError(f"output {str(path)!r} holds a {existing.get('kind')} store, and this command writes a "
-                         f"{kind} store; --overwrite replaces a store of the same kind only. Remove it yourself "
-                         f"if it is no longer needed, or choose another -o")
     if not folder_writable(path.parent):
         raise StoreError(f"cannot write the output {str(path)!r}: its folder {str(path.parent)!r} cannot be written "
                          f"(read-only, or a file is in the way); choose another -o")

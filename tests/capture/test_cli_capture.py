@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 
@@ -204,3 +205,42 @@ def test_sigterm_stops_a_capture_as_cleanly_as_ctrl_c(tmp_path):
     assert not store.record["complete"] and 0 < store.array("done").sum() < 23
     assert store.metadata["sessions"][-1]["outcome"] == "terminated (SIGTERM)"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.zarr"]  # no lock beside it
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_stage_whose_batch_worker_dies_stops_as_on_sigterm(tmp_path):
+    """Batch runs each stage with NLOSPIPE_PARENT_PID set: when that parent dies (a worker of a batch
+    stopped by a signal to the batch process alone), the stage gets SIGTERM and stops cleanly, where
+    it ran on as an orphan holding its lock."""
+    import signal
+    import time
+
+    out = tmp_path / "c.zarr"
+    stage = [sys.executable, "-m", "nlospipe", "capture", "--device", "sim", "--rig", str(SMALL), "--frames", "3000",
+             "-o", str(out)]
+    parent_script = ("import os, subprocess, sys, time\n"
+                     "env = dict(os.environ, NLOSPIPE_PARENT_PID=str(os.getpid()))\n"
+                     f"child = subprocess.Popen({stage!r}, env=env)\n"
+                     "print(child.pid, flush=True)\n"
+                     "time.sleep(600)\n")
+    parent = subprocess.Popen([sys.executable, "-c", parent_script], cwd=tmp_path, stdout=subprocess.PIPE, text=True)
+    child_pid = int(parent.stdout.readline())
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (out / "done").exists():
+        time.sleep(0.1)
+    time.sleep(1.5)
+    parent.send_signal(signal.SIGKILL)  # cannot be caught: only the death signal can tell the child
+    parent.wait(timeout=10)
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child_pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        os.kill(child_pid, signal.SIGKILL)
+        pytest.fail("the stage ran on after its parent died")
+    store = open_store(out, "capture", allow_partial=True)
+    assert not store.record["complete"] and store.metadata["sessions"][-1]["outcome"] == "terminated (SIGTERM)"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.zarr"]

@@ -142,3 +142,22 @@ def test_calibrate_on_a_workstation_with_a_copy_of_the_rig(run, tmp_path):
     result = invoke("calibrate", run / "sweep.zarr", "--rig", tmp_path / "same" / "rigs" / "small.toml",
                     "-o", tmp_path / "c2.zarr")
     assert result.exit_code == 1 and "differ in [pmd] correlation_file:" in result.text, result.output
+
+
+def test_an_interrupted_simulate_target_leaves_the_folder_as_it_was(tmp_path, monkeypatch):
+    """simulate target --overwrite stopped before its files are complete: the folder keeps every
+    old file byte for byte and no hidden folder (it wrote its images straight into the folder)."""
+    import nlospipe.stages.target_images as target_module
+
+    folder = tmp_path / "target"
+    args = ("simulate", "target", "--rig", SMALL, "--rows", "4", "--cols", "5", "--fill", "0.7", "-o", folder)
+    assert invoke(*args).exit_code == 0
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(target_module.np, "savez", stop)  # truth.npz comes after the images
+    result = invoke(*args, "--seed", "3", "--overwrite")
+    assert result.exit_code == 130, result.output
+    assert {p.name: p.read_bytes() for p in folder.iterdir()} == before

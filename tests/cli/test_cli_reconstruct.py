@@ -280,6 +280,39 @@ def test_an_interrupted_render_overwrite_keeps_every_old_figure(stores, tmp_path
     assert sorted(p.name for p in figures.iterdir()) == sorted(render_module.FILES)
 
 
+def test_a_ctrl_c_during_the_swap_waits_until_one_whole_set_is_in_place(stores, tmp_path, monkeypatch):
+    """Ctrl-C while the figures are renamed in is held back to the end of the renames: the folder
+    then holds every new figure and no hidden folder, and the command still stops with 130."""
+    import signal
+
+    import nlospipe.stages.render as render_module
+
+    folder, paths = stores
+    volume = tmp_path / "volume.zarr"
+    assert run("reconstruct", paths["transient"], "-o", volume, "--max-iter", "3", "--irl1-rounds", "1")[0] == 0
+    figures, fresh = tmp_path / "figures", tmp_path / "fresh"
+    assert run("render", volume, "-o", figures, "--threshold", "0.05")[0] == 0
+    assert run("render", volume, "-o", fresh, "--threshold", "0.2")[0] == 0
+    import tifffile
+
+    before = tifffile.imread(figures / "depth_peak.tif")  # at 0.05: more columns than at 0.2
+    real_rename = Path.rename
+
+    def rename_with_ctrl_c(self, target):
+        if self.parent.name.startswith(".render-") and Path(target).parent == figures:  # a new figure moving in
+            signal.raise_signal(signal.SIGINT)  # pending: blocked until the swap is over
+        return real_rename(self, target)
+
+    monkeypatch.setattr(Path, "rename", rename_with_ctrl_c)
+    code, _ = run("render", volume, "-o", figures, "--overwrite", "--threshold", "0.2")
+    monkeypatch.setattr(Path, "rename", real_rename)
+    assert code == 130
+    assert sorted(p.name for p in figures.iterdir()) == sorted(render_module.FILES)
+    for name in ("depth_peak.tif", "confidence.tif", "albedo.tif"):  # the new set, as a plain render writes it
+        np.testing.assert_array_equal(tifffile.imread(figures / name), tifffile.imread(fresh / name), err_msg=name)
+    assert not np.array_equal(np.isfinite(before), np.isfinite(tifffile.imread(figures / "depth_peak.tif")))
+
+
 class _Notes:
     """A progress sink that keeps the notes."""
 

@@ -343,6 +343,8 @@ def test_overwrite_refuses_a_store_of_another_kind(tmp_path):
             entered = True
     assert not entered
     assert open_store(path, verify=True).record == old
+    with pytest.raises(StoreError, match="holds a capture store"):  # without --overwrite too: no false hint
+        check_output_path(path, overwrite=False, kind="volume")
     assert check_output_path(path, overwrite=True, kind="capture") == path
     assert check_output_path(path, overwrite=True) == path  # no kind given: the caller checks it later
     write(path, "capture", overwrite=True)
