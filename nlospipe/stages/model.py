@@ -282,8 +282,13 @@ def transport_geometry(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns:
 
 def column_norms(op, probes: int = 16, seed: int = 0, row_weights: np.ndarray | None = None) -> np.ndarray:
     """``||W P e_j||`` for every voxel ``j`` (volume shape), ``W = diag(row_weights)`` (the output's
-    shape; None: the identity): exact for the sparse matrix, a Hutchinson estimate
-    ``sqrt(mean_z z * P^T W^2 P z)`` with Rademacher probes otherwise."""
+    shape; None: the identity): exact for the sparse matrix and the procedural ``P``, a Hutchinson
+    estimate ``sqrt(mean_z z * P^T W^2 P z)`` with Rademacher probes for any other operator. (The
+    estimate is poor where neighbouring columns overlap, as a voxel's do: on the small rig 16
+    probes put some columns at 0.002 of their norm, and the normalised solve then took a step 400
+    times too short.)"""
+    if isinstance(op, ProceduralTransport):
+        return np.sqrt(op.column_square_sums(row_weights))
     if isinstance(op, SparseTransport):
         from nlospipe.transport.kernels import column_square_sums, weighted_column_square_sums
 

@@ -780,6 +780,17 @@ class ProceduralTransport(Linop):
         return out
 
     def _adjoint(self, y):
+        return self._gather(y, squared=False).astype(np.float32)
+
+    def column_square_sums(self, row_weights: np.ndarray | None = None) -> np.ndarray:
+        """``||W P e_j||^2`` for every voxel (volume shape, float64), exact, one pass over the taps
+        chunk by chunk: ``W = diag(row_weights)`` ((N, T) or broadcastable; None: the identity)."""
+        weights = np.ones(self.oshape) if row_weights is None else np.broadcast_to(row_weights, self.oshape)
+        return self._gather(np.square(weights, dtype=np.float64), squared=True).reshape(self.ishape)
+
+    def _gather(self, y, squared: bool) -> np.ndarray:
+        """``sum_rows y[row] P[row, j]`` per voxel, or with ``squared`` ``sum_rows y[row] P[row, j]^2``
+        (float64, flat); the guard bins, where taps outside the window land, hold 0."""
         T = self.geom.n_bins
         m = self._pre.n_active
         n_taps = self._pre.n_taps
@@ -789,12 +800,14 @@ class ProceduralTransport(Linop):
         def run(chunk):
             p0, p1 = chunk
             flat, weight = self._padded_taps(p0, p1)
+            if squared:
+                weight *= weight
             weight *= ypad[p0:p1].ravel()[flat]
             vox = np.broadcast_to(np.arange(m, dtype=np.int64)[None, :, None], (p1 - p0, m, n_taps)).ravel()
             return np.bincount(vox, weights=weight, minlength=m)
 
         acc = np.sum(self._map(run), axis=0)
-        out = np.zeros(self.isize, dtype=np.float32)
+        out = np.zeros(self.isize, dtype=np.float64)
         out[self._pre.cols] = acc
         return out
 

@@ -91,15 +91,18 @@ def test_reconstruct_a_capture_with_its_calibration(stores):
     assert np.all(np.isfinite(store.array("volume")))
 
 
-def test_procedural_operator_gives_the_same_volume_as_the_sparse_one(stores):
+@pytest.mark.parametrize("solver", ["admm", "nnls"])
+def test_procedural_operator_gives_the_same_volume_as_the_sparse_one(stores, solver):
+    """Both forms of P, and their column norms (exact for both; the procedural ones were a
+    Hutchinson estimate that set NNLS's step 400 times too short), give one volume."""
     folder, paths = stores
-    a, b = folder / "v-sparse.zarr", folder / "v-proc.zarr"
-    # --l1 0: the L1 weights (exact column norms vs a Hutchinson estimate) play no part
-    common = ("--max-iter", "5", "--irl1-rounds", "1", "--l1", "0")
+    a, b = folder / f"v-sparse-{solver}.zarr", folder / f"v-proc-{solver}.zarr"
+    common = ("--solver", solver, "--max-iter", "5" if solver == "admm" else "40", "--irl1-rounds", "1")
     assert run("reconstruct", paths["transient"], "-o", a, *common)[0] == 0
     assert run("reconstruct", paths["transient"], "-o", b, "--operator", "procedural", *common)[0] == 0
     va, vb = open_store(a).array("volume"), open_store(b).array("volume")
     np.testing.assert_allclose(vb, va, atol=1e-4 * np.abs(va).max())
+    assert open_store(b).metadata["operator_norm"] == pytest.approx(open_store(a).metadata["operator_norm"], rel=1e-3)
 
 
 def test_a_capture_without_calibration_is_refused(stores):

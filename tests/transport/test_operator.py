@@ -134,6 +134,28 @@ def test_dot_test_float32(kernel, form, masked):
     assert dot_test(op, rng=np.random.default_rng(5)) < 1e-5
 
 
+@pytest.mark.parametrize("window", ["full", "cut_end"])
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_procedural_column_norms_are_the_matrix_ones(kernel, window):
+    """``ProceduralTransport.column_square_sums`` is exact: the squared column norms of the sparse
+    matrix, with and without row weights, taps outside the window left out."""
+    from nlospipe.stages.model import column_norms
+
+    geom = _dot_geom(kernel, masked=True)
+    if window == "cut_end":
+        geom = make_geom(kernel, wall_points=_wall_points(6, 5), grid=geom.grid, active=geom.active,
+                         bins=TimeBins(17.0, 0.12, 25))
+    dense = build_sparse(geom).toarray().astype(np.float64)
+    proc = ProceduralTransport(geom, chunk_pixels=7)
+    np.testing.assert_allclose(proc.column_square_sums().ravel(), (dense ** 2).sum(axis=0), rtol=1e-5,
+                               atol=1e-12 * (dense ** 2).sum(axis=0).max())
+    weights = np.random.default_rng(2).random(geom.oshape)
+    want = ((weights.reshape(-1, 1) * dense) ** 2).sum(axis=0)
+    np.testing.assert_allclose(proc.column_square_sums(weights).ravel(), want, rtol=1e-5, atol=1e-12 * want.max())
+    np.testing.assert_allclose(column_norms(proc, row_weights=weights).ravel(), np.sqrt(want), rtol=1e-5,
+                               atol=1e-6 * np.sqrt(want).max())
+
+
 # --------------------------------------------------------------------------------------
 # sparse == procedural == brute force
 # --------------------------------------------------------------------------------------
