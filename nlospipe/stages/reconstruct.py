@@ -479,6 +479,15 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         raise NlosError(f"no path through the hidden-volume box lands in the data's time window: {arrive}, the "
                         f"data cover {window_ns[0]:.4g}-{window_ns[1]:.4g} ns. Check the rig's positions (metres, "
                         f"not millimetres), its [volume] box and the time axis")
+    step_ns = float(np.median(np.diff(time_ns))) if len(time_ns) > 1 else 0.0
+    cut = [f"ends at {window_ns[1]:.4g} ns, before the last arrival from the box ({reach.last_ns:.4g} ns): its far "
+           f"part cannot show"] if reach.last_ns > window_ns[1] + step_ns else []
+    cut += [f"starts at {window_ns[0]:.4g} ns, after the first arrival from the box ({reach.first_ns:.4g} ns): its "
+            f"near part cannot show"] if reach.first_ns < window_ns[0] - step_ns else []
+    if cut:
+        info["time_window_cut"] = cut
+        progress.note(f"warning: the data's time window {' and '.join(cut)}; a surface there is reconstructed as "
+                      f"missing or misplaced. Shrink the box (--volume of the import) or give data that cover it")
     if substeps > 1 and reach.active is not None:
         reach = replace(reach, active=np.repeat(reach.active, substeps, axis=0))
     info["time_bins"] = [int(reach.bins.start), int(reach.bins.stop)]

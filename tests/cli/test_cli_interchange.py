@@ -331,6 +331,11 @@ def test_a_box_without_signal_and_an_l1_out_of_range_are_named(tmp_path):
     assert "no voxel of the volume box has signal" in result.text
     assert "above NNLS's range [0, 1]" in result.text
     assert "the volume explains only 0.0 % of the data's energy" in result.text
+    near = tmp_path / "near.zarr"  # VOLUME's paths (23.6-28.5 ns) run past both ends of the window
+    assert import_tal(src, near).exit_code == 0
+    result = invoke("reconstruct", near, "-o", tmp_path / "n.zarr", "--max-iter", "2")
+    assert result.exit_code == 0 and "warning: the data's time window ends at 26.5 ns, before the last arrival" \
+        in result.text and "starts at 24.1 ns, after the first arrival" in result.text, result.output
     far = tmp_path / "far.zarr"
     assert invoke("import", "tal", src, "-o", far, "--volume=-0.6,-0.3,6.0,0.2,0.3,6.8", "--voxel-size",
                   "0.1").exit_code == 0
