@@ -51,6 +51,12 @@ def resolve_cache_dir(input_path: str | Path, explicit: str | Path | None = None
     if chosen:
         folder = Path(chosen).expanduser()
         how = "--cache-dir" if explicit else f"${CACHE_ENV}"
+        from nlospipe.stores.store import holds_store_record
+
+        inside = next((p for p in (folder, *folder.resolve().parents) if holds_store_record(p)), None)
+        if inside is not None:
+            raise NlosError(f"the operator cache folder {str(folder)!r} ({how}) is inside the store {str(inside)!r}; "
+                            f"operators written there would damage it (its checksum). Choose a folder of its own")
         if not writable(folder):
             raise NlosError(f"the operator cache folder {str(folder)!r} ({how}) cannot be written; choose a "
                             f"writable one")

@@ -42,6 +42,19 @@ def test_explicit_and_environment_folders_win_and_must_be_writable(no_env, monke
         resolve_cache_dir(tmp_path / "t.zarr", blocker / "sub")
 
 
+def test_a_cache_folder_inside_a_store_is_refused(no_env, tmp_path):
+    """Operators cached into a store (--cache-dir pointing at the input, or below it) would break
+    its checksum: refused, and the store stays valid."""
+    from nlospipe.stores.store import open_store
+
+    store = tmp_path / "t.zarr"
+    assert invoke("simulate", "correlation", "--rig", RIG, "-o", store).exit_code == 0
+    for folder in (store, store / "sub"):
+        with pytest.raises(NlosError, match="is inside the store"):
+            resolve_cache_dir(tmp_path / "t.zarr", folder)
+    assert open_store(store, verify=True).record["complete"]
+
+
 def test_a_read_only_input_folder_falls_back_to_the_user_cache_with_a_note(no_env, monkeypatch, tmp_path):
     real = operator_cache.writable
     data = tmp_path / "dataset"
