@@ -64,10 +64,12 @@ def volume_detection(store, threshold: float | None = None, relative: float | No
 def detection_threshold(confidence: np.ndarray, threshold: float | None = None,
                         relative: float = DEFAULT_RELATIVE) -> float:
     """The absolute threshold a column's confidence must reach: ``threshold`` when given, else
-    ``relative * percentile(confidence, 99)`` (``inf`` when that is not positive: nothing detected)."""
+    ``relative * percentile(confidence, 99)`` over the finite columns (``inf`` when that is not
+    positive: nothing detected). A column is detected only where its confidence is also above 0."""
     if threshold is not None:
         return float(threshold)
-    reference = float(np.percentile(confidence, REFERENCE_PERCENTILE)) if confidence.size else 0.0
+    finite = confidence[np.isfinite(confidence)]  # a damaged voxel (NaN) must not blind the whole map
+    reference = float(np.percentile(finite, REFERENCE_PERCENTILE)) if finite.size else 0.0
     return relative * reference if reference > 0 else math.inf
 
 
@@ -105,6 +107,6 @@ def surface_maps(volume: np.ndarray, grid: VoxelGrid, threshold: float | None = 
     albedo = (np.maximum(confidence, 0) + np.where(peak_index > 0, np.maximum(lower, 0), 0)
               + np.where(peak_index < nz - 1, np.maximum(upper, 0), 0))
     used = detection_threshold(confidence, threshold, relative)
-    detected = confidence >= used
+    detected = (confidence >= used) & (confidence > 0)  # a column with no light holds no surface, even at 0
     return SurfaceMaps(peak_depth.astype(np.float32), expected.astype(np.float32), albedo.astype(np.float32),
                        confidence.astype(np.float32), detected, used)

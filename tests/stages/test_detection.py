@@ -108,3 +108,22 @@ def test_default_detection_follows_the_units_the_input_recorded():
     assert volume_detection(_Store({"calibrated_units": False})) == (None, DEFAULT_RELATIVE)  # imports
     assert volume_detection(_Store({"calibrated_units": False}), threshold=0.3)[0] == 0.3
     assert volume_detection(_Store({}), relative=0.5) == (None, 0.5)
+
+
+def test_threshold_zero_detects_no_empty_column_and_a_nan_voxel_blinds_nothing():
+    """At --threshold 0 a column whose volume is all zero is not a surface (558 such columns were
+    reported at the box's front face); a few NaN voxels (a damaged store read with --no-verify) leave
+    the relative reference, and so the detection, of the other columns as they were (it was inf)."""
+    from nlospipe.grid import VoxelGrid
+    from nlospipe.stages.surface import surface_maps
+
+    grid = VoxelGrid((0.0, 0.0, 1.0), (0.05, 0.05, 0.05), (6, 4, 5))
+    volume = np.zeros(grid.shape, np.float32)
+    volume[2, 1, 1], volume[3, 2, 3] = 1.0, 0.5
+    maps = surface_maps(volume, grid, threshold=0.0)
+    assert maps.detected.sum() == 2
+    clean = surface_maps(volume, grid, relative=0.2)
+    volume[0, 3, 4] = np.nan
+    damaged = surface_maps(volume, grid, relative=0.2)
+    assert damaged.threshold == pytest.approx(clean.threshold, rel=0.05)  # the 99th percentile of one column fewer
+    assert damaged.detected[1, 1] and damaged.detected[2, 3]
