@@ -191,17 +191,19 @@ def evaluate(
 
     _check_detection(threshold, relative)
     metrics = run(volume, truth, threshold, against, relative)
-    if as_json:
-        typer.echo(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                               for k, v in metrics.items()}))
-        return
+    # warnings go to stderr (the console's), also with --json, whose object alone goes to stdout
     if metrics.get("truth_is_the_input") is False:
         console.print(f"[yellow]warning[/]: {str(volume)!r} was not reconstructed from {str(truth)!r} (nor from a "
                       f"store made from it); its scene may be another, and then so are these metrics")
     if metrics.get("detected_columns") == 0:
+        advice = ("lower --relative" if threshold is None and relative is not None else
+                  "lower --threshold, or read the volume relative to itself with --relative 0.2")
         console.print(f"warning: no column reaches the detection threshold ({metrics['threshold']:.4g}): the depth "
-                      f"map is empty and the depth metrics are undefined; lower --threshold, or read the volume "
-                      f"relative to itself with --relative 0.2")
+                      f"map is empty and the depth metrics are undefined; {advice}")
+    if as_json:
+        typer.echo(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                               for k, v in metrics.items()}))
+        return
     table = Table(title=f"{volume} against {truth}")
     table.add_column("metric")
     table.add_column("value", justify="right")

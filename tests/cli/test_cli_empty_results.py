@@ -70,7 +70,9 @@ def test_nothing_detected_gives_no_depth_metrics_and_says_so(made, tmp_path):
             out.put(name, empty)
     result = invoke("evaluate", zero, "--truth", made / "letters.zarr")
     assert result.exit_code == 0 and "no column reaches the detection threshold" in result.text
-    metrics = json.loads(invoke("evaluate", zero, "--truth", made / "letters.zarr", "--json").output.splitlines()[-1])
+    result = invoke("evaluate", zero, "--truth", made / "letters.zarr", "--json")
+    metrics = json.loads(result.stdout)  # stdout holds the JSON alone; the warning goes to stderr, not away
+    assert "no column reaches the detection threshold" in result.stderr
     assert metrics["detected_columns"] == 0 and metrics["recall_10cm"] == 0
     for key in ("depth_median_m", "depth_mean_m", "within_15cm", "within_5cm", "depth_p90_m"):
         assert metrics[key] is None, key
