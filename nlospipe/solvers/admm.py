@@ -313,7 +313,10 @@ def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSe
         peak = float(np.abs(v).max())
         if peak > 0:
             weights = (base / (np.abs(v) / peak + settings.irl1_eps)).astype(np.float32)
-    result.volume = (v * (scale / a_norm)).astype(np.float32)
+    volume = v * (scale / a_norm)
+    if settings.nonnegative:  # v is the v-step's least-squares iterate; the constraint holds on its split
+        volume = np.maximum(volume, 0.0)  # copy, so the volume keeps it too (its peaks are unchanged)
+    result.volume = volume.astype(np.float32)
     return result
 
 

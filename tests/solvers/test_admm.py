@@ -129,6 +129,20 @@ def test_heightfield_and_nonnegativity_hold_for_the_split_variable():
     assert (hf >= 0).all()
 
 
+def test_the_returned_volume_is_nonnegative_where_the_settings_say_so():
+    """The v-step's iterate may dip below 0 (4604 voxels of an imported board did, to -6 % of the
+    peak); the volume returned under ``nonnegative`` does not, and ``--signed`` keeps the sign."""
+    rng = np.random.default_rng(7)
+    op = _transport()
+    v_true, _, _ = _planted(op.ishape, rng)
+    clean = op.forward(v_true)
+    data = clean + 0.05 * np.abs(clean).max() * rng.standard_normal(op.oshape).astype(np.float32)
+    settings = ADMMSettings(max_iter=20, irl1_rounds=1)
+    assert (solve_irl1(op, data, settings).volume >= 0).all()
+    signed = solve_irl1(op, data, ADMMSettings(max_iter=20, irl1_rounds=1, nonnegative=False, heightfield=False))
+    assert (signed.volume < 0).any()
+
+
 def test_settings_are_validated():
     with pytest.raises(ValueError, match="variant"):
         ADMMSettings(variant="fast")
