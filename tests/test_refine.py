@@ -153,7 +153,7 @@ def test_an_empty_coarse_result_gives_an_empty_volume_with_a_note(small_capture,
     """As if the coarse solve had found nothing: no fine voxel is modelled and the volume is empty."""
     folder, capture, calib = small_capture
     original = refine.refinement
-    monkeypatch.setattr(refine, "refinement", lambda v, coarse, fine: original(np.zeros_like(v), coarse, fine))
+    monkeypatch.setattr(refine, "refinement", lambda v, coarse, fine, **kw: original(np.zeros_like(v), coarse, fine, **kw))
     volume = folder / "volume-empty.zarr"
     code, out = run("reconstruct", capture, "--calibration", calib, "-o", volume, "--coarse-to-fine", "2",
                     "--max-iter", "3", "--irl1-rounds", "1")

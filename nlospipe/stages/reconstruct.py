@@ -27,6 +27,7 @@ from nlospipe.solvers.linop import Compose, Linop, Multiply
 from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
 from nlospipe.stages import data_support, model, noise_weights, operator_cache, orientation, refine
 from nlospipe.stages.refine import Refinement
+from nlospipe.stages.surface import DEFAULT_RELATIVE, detection_threshold
 from nlospipe.stores.store import Store, check_output_path, create_store, open_store
 from nlospipe.transport.operator import TransportGeometry
 
@@ -664,7 +665,10 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     with progress.task(f"coarse solve ({coarse_edge * 100:g} cm voxels)", total=solver.irl1_rounds * solver.max_iter) as advance:
         result = solve_irl1(problem.data_op, problem.data, solver, callback=lambda record: advance(1),
                             column_norms=problem.column_norms)
-    refined = refine.refinement(result.volume, problem.grid, fine)
+    seed = refine.SEED_FRACTION * refine.DEFAULT_THRESHOLD  # in the units of v: calibrated data
+    if not source.metadata.get("calibrated_units", True):  # an import's arbitrary units: relative to the volume
+        seed = refine.SEED_FRACTION * detection_threshold(result.volume.max(axis=0), None, DEFAULT_RELATIVE)
+    refined = refine.refinement(result.volume, problem.grid, fine, threshold=seed)
     norm_max = float(problem.column_norms.max()) / factor**2
     record = {"coarse_factor": factor, "grid": problem.grid.to_dict(), "pixel_bin": pixel_bin,
               "iterations": len(result.history), "converged_rounds": [bool(c) for c in result.converged_rounds],

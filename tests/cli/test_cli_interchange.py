@@ -410,3 +410,17 @@ def test_export_overwrite_replaces_only_its_own_files(tmp_path):
     mine = tmp_path / "mine.hdf5"
     assert invoke("export", "tal", store, "-o", mine).exit_code == 0
     assert invoke("export", "tal", store, "-o", mine, "--overwrite").exit_code == 0
+
+
+def test_coarse_to_fine_on_an_import_seeds_relative_to_its_coarse_volume(tmp_path):
+    """An import's units are arbitrary (values near 1e-6 on the renders): the coarse solve's seed
+    columns are chosen relative to its own volume, as detection is, where the absolute 0.1 seeded
+    none and left only the coarse volume."""
+    src, out = tal_file(tmp_path / "a.hdf5"), tmp_path / "t.zarr"
+    assert import_tal(src, out).exit_code == 0
+    result = invoke("reconstruct", out, "-o", tmp_path / "v.zarr", "--coarse-to-fine", "2", "--depth-substeps", "1",
+                    "--max-iter", "5", "--irl1-rounds", "1")
+    assert result.exit_code == 0, result.output
+    seeds = open_store(tmp_path / "v.zarr").metadata["coarse_to_fine"]
+    assert seeds["seed_columns"] > 0 and seeds["active_voxels"] > 0 and seeds["seed_threshold"] < 0.1
+    assert "found no surface" not in result.text
