@@ -717,6 +717,17 @@ gradient reads (2 up to 65 536 active voxels; :mod:`nlospipe.transport.gradient_
 never forms the transpose. Sizes the memory check of the pass."""
 
 
+ADMM_ONLY_FLAGS = {"tv_weight": "--tv", "heightfield": "--no-heightfield", "nonnegative": "--signed",
+                   "precondition": "--precondition", "variant": "--variant", "irl1_rounds": "--irl1-rounds"}
+"""ADMM settings that NNLS has no counterpart for, with the flag that changes each."""
+
+
+def admm_only_flags(solver: ADMMSettings) -> list[str]:
+    """The flags of :data:`ADMM_ONLY_FLAGS` whose setting differs from ADMM's default."""
+    default = ADMMSettings()
+    return [flag for name, flag in ADMM_ONLY_FLAGS.items() if getattr(solver, name) != getattr(default, name)]
+
+
 def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMSettings = ADMMSettings(),
                   nnls: NNLSSettings = NNLSSettings(), coarse: CoarseStage | None = None, progress=QUIET):
     """Solve with the solver :func:`choose_solver` picks, then, where ``settings.orientation`` resolves
@@ -724,6 +735,12 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
     (:func:`oriented_problem`). Returns ``(problem, result, method)``: the problem of the last solve
     (its ``info["orientation"]`` records the pass)."""
     method = choose_solver(settings.solver, problem.info["depth_substeps"])
+    if method == "nnls":
+        unused = admm_only_flags(solver)
+        if unused:
+            progress.note(f"note: NNLS, which --solver {settings.solver} chose here, has no {', '.join(unused)} "
+                          f"(ADMM's priors and rounds; NNLS is non-negative always) and ignores them; pass --solver "
+                          f"admm to use them")
     resolved = noise_weights.time_resolved(problem.weighted_transport, problem.info.get("time_model", "capture"),
                                            problem.info["depth_substeps"])
     try:

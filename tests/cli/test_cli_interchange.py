@@ -424,3 +424,16 @@ def test_coarse_to_fine_on_an_import_seeds_relative_to_its_coarse_volume(tmp_pat
     seeds = open_store(tmp_path / "v.zarr").metadata["coarse_to_fine"]
     assert seeds["seed_columns"] > 0 and seeds["active_voxels"] > 0 and seeds["seed_threshold"] < 0.1
     assert "found no surface" not in result.text
+
+
+def test_admm_only_settings_under_nnls_are_named_as_ignored(tmp_path):
+    """--tv, --signed, --precondition ... under NNLS (the solver for time-resolved data) changed
+    nothing and said nothing; now a note names them, and a plain run has no such note."""
+    src, out = tal_file(tmp_path / "a.hdf5"), tmp_path / "t.zarr"
+    assert import_tal(src, out).exit_code == 0
+    result = invoke("reconstruct", out, "-o", tmp_path / "v.zarr", "--max-iter", "2", "--tv", "0.5", "--signed",
+                    "--precondition")
+    assert result.exit_code == 0, result.output
+    assert "note: NNLS, which --solver auto chose here, has no --tv, --signed, --precondition" in result.text
+    plain = invoke("reconstruct", out, "-o", tmp_path / "w.zarr", "--max-iter", "2")
+    assert plain.exit_code == 0 and "NNLS, which --solver" not in plain.text
