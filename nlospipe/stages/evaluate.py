@@ -140,6 +140,14 @@ def _imported_truth(truth_store, grid: VoxelGrid) -> dict[str, np.ndarray]:
                         f"volume's columns differ; the truth file it was imported from ({source!r}) is not there "
                         f"to re-derive it. Reconstruct at the import's voxel size, or import again with "
                         f"--voxel-size and --truth")
+    recorded = truth_store.metadata.get("truth_checksum")  # absent in stores imported before session 12
+    if recorded is not None:
+        from nlospipe.stages.interchange import file_sha256
+
+        if file_sha256(Path(source)) != recorded:
+            raise NlosError(f"the truth file {source!r} has changed since {str(truth_store.path)!r} was imported from "
+                            f"it (its checksum differs), so the truth it gives may be another scene's; restore it, "
+                            f"or import again with --truth")
     return load_truth_file(source, rig_from_dict(truth_store.rig), grid)
 
 

@@ -353,7 +353,8 @@ class ExportSummary:
     delta_t_m: float
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """``"sha256:<hex>"`` of a file's bytes, read in 1 MiB blocks."""
     digest = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -467,12 +468,13 @@ def import_tal(path: str | Path, output: str | Path, volume, voxel_size_m: float
     order = np.lexsort((pixel_index[:, 1], pixel_index[:, 0]))  # row-major pixel order, as every store
     step_ns = step_m / C_LIGHT_M_PER_NS
     metadata = {
-        "method": "exact", "source": "tal", "calibrated_units": False, "source_file": str(path.resolve()), "source_checksum": _sha256(path),
+        "method": "exact", "source": "tal", "calibrated_units": False, "source_file": str(path.resolve()), "source_checksum": file_sha256(path),
         "scene_info": capture.scene_info, "h_format": "T_Sx_Sy" if capture.grid_shape else "T_Si",
         "grid_shape_sx_sy": list(capture.grid_shape) if capture.grid_shape else None,
         "native_delta_t_m": capture.delta_t_m, "t_start_m": capture.t_start_m,
         "t_accounts_first_and_last_bounces": capture.accounts_first_last, "time_resolution_ns": step_ns,
         "laser_normal": capture.laser_normal.tolist(), "grid": grid.to_dict(),
+        "truth_checksum": file_sha256(Path(truth)) if truth is not None else None,
     } | facts
     settings = {"scene": scene, "volume_m": list(volume), "voxel_size_m": float(voxel_size_m),
                 "time_step_ns": step_ns, "truth": str(Path(truth).resolve()) if truth is not None else None}

@@ -298,6 +298,14 @@ def test_evaluate_at_another_voxel_size_reads_the_imported_truth_file(tmp_path):
     with np.load(truth) as data:
         want = truth_on_grid(data["x_m"], data["y_m"], data["depth_m"], data["albedo"], grid)
     assert metrics["occupied_columns"] == int(np.isfinite(want["depth_m"]).sum()) > 0
+    with np.load(truth) as data:  # the file edited since the import read it: mirrored, say
+        mirrored = {key: data[key] for key in data.files} | {"depth_m": data["depth_m"][:, ::-1]}
+    original = truth.read_bytes()
+    np.savez(truth, **mirrored)
+    result = invoke("evaluate", volume, "--truth", out)
+    assert result.exit_code == 1 and "has changed since" in result.text, result.output
+    truth.write_bytes(original)
+    assert invoke("evaluate", volume, "--truth", out).exit_code == 0
     truth.rename(tmp_path / "moved.npz")
     result = invoke("evaluate", volume, "--truth", out)
     assert result.exit_code == 1 and "is not there to re-derive it" in result.text, result.output
