@@ -179,7 +179,7 @@ def evaluate(
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
     relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
     as_json: bool = typer.Option(False, "--json", metavar="", help="print the metrics as one JSON object"),
-    against: Path = typer.Option(None, "--against", help="another volume store on the same grid (e.g. the joint "
+    against: Path = typer.Option(None, "--against", help="another volume store on the same columns (e.g. the joint "
                                  "reconstruction): also report the median depth difference (m) where both detect"),
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
 ):
@@ -195,6 +195,9 @@ def evaluate(
     if metrics.get("truth_is_the_input") is False:
         console.print(f"[yellow]warning[/]: {str(volume)!r} was not reconstructed from {str(truth)!r} (nor from a "
                       f"store made from it); its scene may be another, and then so are these metrics")
+    if metrics.get("against_is_from_the_truth") is False:
+        console.print(f"[yellow]warning[/]: {str(against)!r} was not reconstructed from {str(truth)!r} (nor from a "
+                      f"store made from it); the agreement compares it with another scene's volume")
     if metrics.get("detected_columns") == 0:
         advice = ("lower --relative" if threshold is None and relative is not None else
                   "lower --threshold, or read the volume relative to itself with --relative 0.2")

@@ -152,15 +152,18 @@ def _imported_truth(truth_store, grid: VoxelGrid) -> dict[str, np.ndarray]:
 
 
 def agreement(volume: np.ndarray, reference: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray | None = None,
-              threshold: float | None = None, relative: float = DEFAULT_RELATIVE) -> dict:
-    """How closely two volumes on one grid agree in depth (e.g. pre-factored against joint).
+              threshold: float | None = None, relative: float = DEFAULT_RELATIVE,
+              reference_grid: VoxelGrid | None = None) -> dict:
+    """How closely two volumes on the same columns agree in depth (e.g. pre-factored against joint;
+    ``reference_grid``, default ``grid``, may sample depth otherwise: other depth substeps).
 
     Over the columns where both detect a surface: their count ``agreement_columns`` and the median
     and 90th percentile of ``|peak_depth - reference peak_depth|`` (metres). With the truth, the
     same median over those of them that hold a true surface (``agreement_surface_*``), so columns
     where both volumes show only noise do not decide the number.
     """
-    a, b = surface_maps(volume, grid, threshold, relative), surface_maps(reference, grid, threshold, relative)
+    a = surface_maps(volume, grid, threshold, relative)
+    b = surface_maps(reference, reference_grid or grid, threshold, relative)
     both = a.detected & b.detected
     gap = np.abs(a.peak_depth_m - b.peak_depth_m)
     out: dict = {"agreement_columns": int(both.sum()), "reference_detected_columns": int(b.detected.sum())}
@@ -237,11 +240,14 @@ def evaluate(volume_path: str | Path, truth_path: str | Path, threshold: float |
                       threshold, relative)
     if against is not None:
         reference = open_store(against, "volume")
-        if reference.metadata.get("grid") != volume_store.metadata.get("grid"):
-            raise NlosError(f"{str(against)!r} is on another voxel grid than {str(volume_path)!r}; "
-                            f"reconstruct both with the same --voxel-size to compare them")
+        reference_grid = VoxelGrid.from_dict(reference.metadata["grid"])
+        if not same_columns(reference_grid, grid):
+            raise NlosError(f"{str(against)!r} has other columns than {str(volume_path)!r}; reconstruct both with "
+                            f"the same --voxel-size to compare them (their depth sampling may differ)")
+        check_same_scene_geometry(reference, truth_store)
         metrics |= agreement(volume_store.array("volume"), reference.array("volume"), grid, truth["depth_m"],
-                             threshold, relative)
+                             threshold, relative, reference_grid)
+        metrics["against_is_from_the_truth"] = derived_from(reference, truth_store.id)
     metrics["scene"] = truth_store.settings.get("scene")
     metrics["truth_is_the_input"] = derived_from(volume_store, truth_store.id)
     metrics["seconds_solve"] = volume_store.metadata.get("seconds_solve")
