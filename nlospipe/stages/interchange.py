@@ -415,6 +415,13 @@ def load_truth_file(path: str | Path, rig: Rig, grid: VoxelGrid) -> dict[str, np
         raise NlosError(f"{label} covers x [{x_m.min():.3f}, {x_m.max():.3f}] and y [{y_m.min():.3f}, "
                         f"{y_m.max():.3f}] m, but the volume's columns reach x [{xs.min():.3f}, {xs.max():.3f}] "
                         f"and y [{ys.min():.3f}, {ys.max():.3f}] m")
+    finite = depth[np.isfinite(depth)]
+    zs = grid.axes[2]
+    z_lo, z_hi = float(zs.min()) - 0.5 * grid.voxel_size[2], float(zs.max()) + 0.5 * grid.voxel_size[2]
+    if finite.size and not np.any((finite >= z_lo) & (finite <= z_hi)):
+        raise NlosError(f"{label} puts no surface inside the volume box: its depths span {finite.min():.4g}-"
+                        f"{finite.max():.4g}, the box's z {z_lo:.4g}-{z_hi:.4g} m. Its arrays are in metres "
+                        f"(x_m, y_m, depth_m); a file in another unit, or of another scene, scores nothing")
     return truth_on_grid(x_m, y_m, depth, albedo, grid)
 
 

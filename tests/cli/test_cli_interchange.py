@@ -317,7 +317,10 @@ def test_bad_truth_files_are_named(tmp_path):
     text.write_text("not numbers")
     partial = tmp_path / "partial.npz"
     np.savez(partial, x_m=np.zeros(3), y_m=np.zeros(3), depth_m=np.zeros((3, 3)))
-    for path, message in ((text, "is not a readable .npz archive"), (partial, "lacks the array(s) albedo")):
+    with np.load(_truth_file(tmp_path / "m.npz")) as data:  # the good file in centimetres
+        np.savez(tmp_path / "cm.npz", **{k: data[k] * (100.0 if k != "albedo" else 1.0) for k in data.files})
+    for path, message in ((text, "is not a readable .npz archive"), (partial, "lacks the array(s) albedo"),
+                          (tmp_path / "cm.npz", "puts no surface inside the volume box: its depths span 140-140")):
         result = import_tal(src, tmp_path / "t.zarr", "--truth", path)
         assert result.exit_code == 1 and message in result.text, result.output
         assert "allow_pickle" not in result.text and not (tmp_path / "t.zarr").exists()
