@@ -485,6 +485,11 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
            f"part cannot show"] if reach.last_ns > window_ns[1] + step_ns else []
     cut += [f"starts at {window_ns[0]:.4g} ns, after the first arrival from the box ({reach.first_ns:.4g} ns): its "
             f"near part cannot show"] if reach.first_ns < window_ns[0] - step_ns else []
+    spread_ns = reach.last_ns - reach.first_ns
+    if step_ns > 0 and spread_ns < 2 * step_ns:  # every depth of the box lands in one or two bins
+        progress.note(f"warning: the data's time bins ({step_ns:.4g} ns each) are wider than half the spread of "
+                      f"arrivals from the box ({spread_ns:.4g} ns), so they cannot tell its depths apart: the depth "
+                      f"map will follow the priors, not the data")
     if cut:
         info["time_window_cut"] = cut
         progress.note(f"warning: the data's time window {' and '.join(cut)}; a surface there is reconstructed as "

@@ -448,3 +448,17 @@ def test_admm_only_settings_under_nnls_are_named_as_ignored(tmp_path):
     assert "note: NNLS, which --solver auto chose here, has no --tv, --signed, --precondition" in result.text
     plain = invoke("reconstruct", out, "-o", tmp_path / "w.zarr", "--max-iter", "2")
     assert plain.exit_code == 0 and "NNLS, which --solver" not in plain.text
+
+
+def test_bins_too_wide_to_tell_depths_apart_are_warned_about(tmp_path):
+    """A transient whose bins are wider than half the spread of the box's arrivals holds no depth:
+    a warning says so (one 7 m bin scored recall 0 with 320 columns 'detected' without a word)."""
+    wide = np.random.default_rng(1).random((3, SX * SY)).astype(np.float32)
+    src, out = tal_file(tmp_path / "a.hdf5", H=wide, delta_t_m=3.0, t_start_m=0.0), tmp_path / "t.zarr"
+    assert import_tal(src, out).exit_code == 0
+    result = invoke("reconstruct", out, "-o", tmp_path / "v.zarr", "--max-iter", "2")
+    assert result.exit_code == 0 and "cannot tell its depths apart" in result.text, result.output
+    fine = tal_file(tmp_path / "b.hdf5")
+    assert import_tal(fine, tmp_path / "u.zarr").exit_code == 0
+    assert "cannot tell its depths apart" not in invoke("reconstruct", tmp_path / "u.zarr", "-o", tmp_path / "w.zarr",
+                                                         "--max-iter", "2").text
