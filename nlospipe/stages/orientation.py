@@ -122,6 +122,19 @@ def voxel_slopes(gx: np.ndarray, gy: np.ndarray, grid: VoxelGrid, active: np.nda
     return np.stack([gx[iy, ix], gy[iy, ix]], axis=1)
 
 
+ORIENTATION_NEEDS = ("the orientation pass needs the sparse operator with the linear kernel, a transient whose time "
+                     "model is none and no coarse-to-fine stage")
+
+
+def orientation_obstacles(kernel: str, operator: str, coarse_to_fine: bool, plain_transport: bool = True) -> list[str]:
+    """What keeps the orientation pass from running, in the user's terms (empty: nothing)."""
+    found = [f"--operator {operator}"] if operator != "sparse" else []
+    found += [f"--kernel {kernel}"] if kernel != "linear" else []
+    found += ["coarse-to-fine"] if coarse_to_fine else []
+    found += ["a data term other than P (a capture's C P, or a time model after P)"] if not plain_transport else []
+    return found
+
+
 def resolve_orientation(mode: str, solver: str, plain_transport: bool, time_resolved: bool, kernel: str,
                         operator: str, coarse_to_fine: bool = False) -> bool:
     """Whether the orientation pass runs. ``off``: no. ``on``: yes; it needs the sparse operator with
@@ -133,10 +146,8 @@ def resolve_orientation(mode: str, solver: str, plain_transport: bool, time_reso
         raise ValueError(f"orientation must be one of {', '.join(ORIENTATION_MODES)}, got {mode!r}")
     possible = kernel == "linear" and operator == "sparse" and plain_transport and not coarse_to_fine
     if mode == "on" and not possible:
-        raise ValueError("the orientation pass needs the sparse operator with the linear kernel, a transient whose "
-                         f"time model is none and no coarse-to-fine stage (got {operator}, {kernel}"
-                         f"{', a data term other than P' if not plain_transport else ''}"
-                         f"{', coarse-to-fine' if coarse_to_fine else ''})")
+        obstacles = orientation_obstacles(kernel, operator, coarse_to_fine, plain_transport)
+        raise ValueError(f"{ORIENTATION_NEEDS}; here: {', '.join(obstacles)}")
     if mode == "auto":
         return possible and time_resolved and solver == "nnls"
     return mode == "on"

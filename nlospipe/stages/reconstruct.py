@@ -90,6 +90,9 @@ class ReconstructSettings:
         if self.orientation not in orientation.ORIENTATION_MODES:
             raise SettingsError(f"orientation must be one of {', '.join(orientation.ORIENTATION_MODES)}, "
                                 f"got {self.orientation!r}")
+        obstacles = orientation.orientation_obstacles(self.kernel, self.operator, self.coarse_factor > 1)
+        if self.orientation == "on" and obstacles:  # refused before any work; the data term is known only later
+            raise SettingsError(f"--orientation on: {orientation.ORIENTATION_NEEDS}; here: {', '.join(obstacles)}")
         if self.noise_model not in noise_weights.NOISE_MODELS:
             raise SettingsError(f"noise model must be one of {', '.join(noise_weights.NOISE_MODELS)}, "
                                 f"got {self.noise_model!r}")
@@ -332,7 +335,8 @@ def _check_same_rig(a: Store, b: Store) -> None:
     settings (the sensor's gain and integration time scale ``C``; a calibration of another sensor
     setting gives the volume the wrong albedo, as a walkthrough measured: a 14-bit sensor read
     through a 12-bit calibration scored an albedo scale of 2.04 against 5.39)."""
-    check_same_rig(a.rig, b.rig, repr(str(a.path)), repr(str(b.path)), "calibrate on the rig the capture was taken with")
+    check_same_rig(a.rig, b.rig, repr(str(a.path)), repr(str(b.path)),
+                   "calibrate on the rig the capture was taken with")
 
 
 def load_problem(input_path: str | Path, calibration_path: str | Path | None, settings: ReconstructSettings,

@@ -97,8 +97,24 @@ def test_when_the_pass_runs(mode, solver, plain, resolved, kernel, operator, coa
 @pytest.mark.parametrize(("plain", "operator", "coarse"), [(False, "sparse", False), (True, "procedural", False),
                                                           (True, "sparse", True)])
 def test_on_is_refused_where_facets_cannot_be_built(plain, operator, coarse):
-    with pytest.raises(ValueError, match="sparse operator with the linear kernel"):
+    """The message names what is in the way, and only that."""
+    other_term = r"a data term other than P \(a capture.s C P, or a time model after P\)"
+    want = other_term if not plain else f"--operator {operator}" if operator != "sparse" else "coarse-to-fine"
+    with pytest.raises(ValueError, match=f"sparse operator with the linear kernel.*; here: {want}$"):
         resolve_orientation("on", "nnls", plain, True, "linear", operator, coarse)
+
+
+def test_on_with_a_setting_that_rules_it_out_is_refused_before_any_work():
+    """--orientation on with the procedural operator, the Gaussian kernel or coarse-to-fine is
+    refused by the settings themselves (it was found after the first solve, about 10 s in)."""
+    from nlospipe.errors import SettingsError
+    from nlospipe.stages.reconstruct import ReconstructSettings
+
+    for changes, named in (({"operator": "procedural"}, "--operator procedural"),
+                           ({"kernel": "gaussian"}, "--kernel gaussian"), ({"coarse_factor": 2}, "coarse-to-fine")):
+        with pytest.raises(SettingsError, match=f"--orientation on: .*here: {named}$"):
+            ReconstructSettings(orientation="on", **changes)
+    ReconstructSettings(orientation="auto", operator="procedural")  # auto simply leaves the pass off there
 
 
 def test_an_unknown_mode_is_refused():
