@@ -21,8 +21,8 @@ The last two are :mod:`nlospipe.stages.volume_export`'s.
 Images are (y, x) with y up (row 0 at the top is the largest y), x to the right, as seen
 from the wall looking into the hidden volume.
 
-All files are written into a hidden folder inside the output first and moved into place once
-every one is complete, then swapped in all together (:func:`nlospipe.stores.file_set.swap_in_files`, with Ctrl-C and SIGTERM
+All files are written into a hidden folder inside the output first and swapped in all together
+once every one is complete (:func:`nlospipe.stores.file_set.write_file_set`, Ctrl-C and SIGTERM
 held back during the renames), so an interrupted ``render`` leaves the output folder with every
 old figure or every new one. Hidden folders a killed render left (``.render-*``) are removed by
 the next. The output may not be an nlospipe store (figures written into one would damage it).
@@ -30,9 +30,6 @@ the next. The output may not be an nlospipe store (figures written into one woul
 
 from __future__ import annotations
 
-import shutil
-import time
-import uuid
 from pathlib import Path
 
 import numpy as np
@@ -40,7 +37,7 @@ import numpy as np
 from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.grid import VoxelGrid
 from nlospipe.stages.surface import SurfaceMaps, surface_maps, volume_detection
-from nlospipe.stores.file_set import signals_held, swap_in_files
+from nlospipe.stores.file_set import write_file_set
 from nlospipe.stores.store import holds_store_record, open_store
 
 FILES = ("depth_peak.tif", "depth_expected.tif", "albedo.tif", "confidence.tif", "depth_peak.png",
@@ -104,25 +101,8 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     existing = [name for name in FILES if (out / name).exists()]
     if existing and not overwrite:
         raise OutputExistsError(f"{str(out)!r} already holds {', '.join(existing)}; pass --overwrite to replace them")
-    created = not out.exists()
-    out.mkdir(parents=True, exist_ok=True)
-    for stale in out.glob(".render-*"):  # left by a render that was killed (kill -9), an hour or more ago
-        if time.time() - stale.stat().st_mtime > 3600:
-            shutil.rmtree(stale, ignore_errors=True)
-    staging = out / f".render-{uuid.uuid4().hex[:12]}"  # inside the output: the moves stay on its filesystem
-    staging.mkdir()
-    backup = out / f".render-old-{uuid.uuid4().hex[:12]}"
-    moved = False
-    try:
-        maps = _write_figures(store, volume_path, grid, staging, threshold, relative)
-        with signals_held():  # a Ctrl-C now is delivered once the folder holds one whole set
-            swap_in_files(staging, backup, out, FILES)
-            moved = True
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-        shutil.rmtree(backup, ignore_errors=True)
-        if created and not moved:
-            shutil.rmtree(out, ignore_errors=True)  # the folder this call made, still empty
+    maps = write_file_set(out, "render", lambda staging: (
+        _write_figures(store, volume_path, grid, staging, threshold, relative), FILES))
     return [out / name for name in FILES], maps
 
 

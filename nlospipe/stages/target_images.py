@@ -11,8 +11,6 @@ the spot is inside the view, ``geometry.toml`` for ``nlospipe calibrate --geomet
 
 from __future__ import annotations
 
-import shutil
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +18,7 @@ import numpy as np
 
 from nlospipe.errors import NlosError, OutputExistsError
 from nlospipe.rig.config import Rig
-from nlospipe.stores.file_set import signals_held, swap_in_files
+from nlospipe.stores.file_set import write_file_set
 
 MIN_DOT_PX = 2.5
 """Smallest dot diameter in pixels that the detector handles."""
@@ -93,23 +91,9 @@ def write_target_images(rig: Rig, folder: str | Path, settings: TargetImageSetti
     origin = centre - 0.5 * (settings.cols - 1) * spacing * col_axis - 0.5 * (settings.rows - 1) * spacing * row_axis
     placement = Placement.make(origin, col_axis, row_axis)
     camera = true_camera(rig, settings.seed, settings.perturb)
-    created = not folder.exists()
-    folder.mkdir(parents=True, exist_ok=True)
-    staging = folder / f".target-{uuid.uuid4().hex[:12]}"  # written whole, then swapped in (stores.file_set)
-    staging.mkdir()
-    try:
-        files, names = _write_images(staging, folder, rig, settings, camera, grid, placement, footprint, origin,
-                                     col_axis, row_axis, spacing, radius)
-        with signals_held():
-            swap_in_files(staging, folder / f".target-old-{uuid.uuid4().hex[:12]}", folder, names)
-            created = False
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-        for old in folder.glob(".target-old-*"):
-            shutil.rmtree(old, ignore_errors=True)
-        if created:
-            shutil.rmtree(folder, ignore_errors=True)  # the folder this call made, still empty
-    return files
+    return write_file_set(folder, "target", lambda staging: _write_images(
+        staging, folder, rig, settings, camera, grid, placement, footprint, origin, col_axis, row_axis, spacing,
+        radius))
 
 
 def _write_images(staging: Path, folder: Path, rig: Rig, settings, camera, grid, placement, footprint, origin,

@@ -9,7 +9,40 @@ each set; any error on the way puts the old files back.
 
 from __future__ import annotations
 
+import shutil
+import time
+import uuid
 from pathlib import Path
+
+STALE_AFTER_S = 3600
+"""Hidden folders of a run that was killed (``kill -9``) are removed by a later run after this long."""
+
+
+def write_file_set(out: Path, prefix: str, write):
+    """Run ``write(staging)`` (it fills the hidden folder ``out/.<prefix>-<hex>`` and returns
+    ``(result, names)``), then swap ``names`` into ``out`` all or none (:func:`swap_in_files`, signals
+    held back); returns ``result``. ``out`` is made if needed and removed again when this call made
+    it and nothing was swapped in; hidden folders older than :data:`STALE_AFTER_S` are removed."""
+    created = not out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(f".{prefix}-*"):
+        if time.time() - stale.stat().st_mtime > STALE_AFTER_S:
+            shutil.rmtree(stale, ignore_errors=True)
+    staging = out / f".{prefix}-{uuid.uuid4().hex[:12]}"  # inside the output: the moves stay on its filesystem
+    backup = out / f".{prefix}-old-{uuid.uuid4().hex[:12]}"
+    staging.mkdir()
+    moved = False
+    try:
+        result, names = write(staging)
+        with signals_held():  # a Ctrl-C now is delivered once the folder holds one whole set
+            swap_in_files(staging, backup, out, names)
+            moved = True
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+        shutil.rmtree(backup, ignore_errors=True)
+        if created and not moved:
+            shutil.rmtree(out, ignore_errors=True)  # the folder this call made, still empty
+    return result
 
 
 def swap_in_files(staging: Path, backup: Path, out: Path, names) -> None:
