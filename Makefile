@@ -1,5 +1,5 @@
 # nlospipe: two commands on a fresh machine.
-#   make test   set up .venv, then run the test suite
+#   make test   set up .venv, then run the linter (ruff) and the test suite; make lint: the linter alone
 #   make demo   set up .venv, then simulate -> reconstruct -> render on the simulated rig
 #   make bench  set up .venv, then run the paper and validation benchmarks (docs/benchmarks.md)
 #   make repro  set up .venv, then reproduce the paper's section 6 (docs/reproductions.md); repro-quick: small rig
@@ -9,7 +9,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 RUN    ?= run
 
-.PHONY: setup test demo bench clean repro repro-quick
+.PHONY: setup test lint demo bench clean repro repro-quick
 
 setup: $(STAMP)
 
@@ -20,7 +20,11 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
+	$(BIN)/ruff check nlospipe tests scripts
 	$(BIN)/python -m pytest
+
+lint: $(STAMP)
+	$(BIN)/ruff check nlospipe tests scripts
 
 demo: $(STAMP)
 	bash scripts/demo.sh $(BIN)/nlospipe $(RUN)

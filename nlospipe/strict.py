@@ -123,8 +123,9 @@ def to_plain(obj) -> Any:
 def read_toml(path, what: str) -> dict:
     """Parse the TOML file ``path``; a missing file or invalid TOML is a :class:`SettingsError`
     that names ``what`` (e.g. "rig file") and the path."""
-    import tomllib
     from pathlib import Path
+
+    import tomllib
 
     path = Path(path)
     if not path.is_file():

@@ -15,9 +15,8 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
-
 from nlospipe.stores.store import open_store
+from scipy.ndimage import gaussian_filter1d
 
 
 def metrics(path: str) -> dict:

@@ -7,7 +7,6 @@ import numba
 import numpy as np
 import pytest
 import scipy.sparse as sp
-
 from nlospipe.solvers.linop import dot_test
 from nlospipe.transport.kernels import CsrKernel, _index_array, balanced_row_blocks, csr_matvec_blocks
 from nlospipe.transport.operator import SparseTransport

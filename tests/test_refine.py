@@ -8,14 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from nlospipe.cli import app
 from nlospipe.grid import VoxelGrid
 from nlospipe.solvers.admm import ADMMSettings, solve_irl1
 from nlospipe.solvers.linop import MatrixLinop
 from nlospipe.stages import refine
 from nlospipe.stores.store import open_store
+from typer.testing import CliRunner
 
 SMALL = str(Path(__file__).resolve().parents[1] / "calib" / "rigs" / "small.toml")
 # the same 0.6 x 0.6 x 1.0 m box at 10 cm and at 5 cm
@@ -153,7 +152,8 @@ def test_an_empty_coarse_result_gives_an_empty_volume_with_a_note(small_capture,
     """As if the coarse solve had found nothing: no fine voxel is modelled and the volume is empty."""
     folder, capture, calib = small_capture
     original = refine.refinement
-    monkeypatch.setattr(refine, "refinement", lambda v, coarse, fine, **kw: original(np.zeros_like(v), coarse, fine, **kw))
+    monkeypatch.setattr(refine, "refinement",
+                        lambda v, coarse, fine, **kw: original(np.zeros_like(v), coarse, fine, **kw))
     volume = folder / "volume-empty.zarr"
     code, out = run("reconstruct", capture, "--calibration", calib, "-o", volume, "--coarse-to-fine", "2",
                     "--max-iter", "3", "--irl1-rounds", "1")
@@ -166,7 +166,8 @@ def test_an_empty_coarse_result_gives_an_empty_volume_with_a_note(small_capture,
 def test_bad_coarse_factor_is_named(small_capture):
     folder, capture, calib = small_capture
     for bad in ("9", "-1"):
-        code, out = run("reconstruct", capture, "--calibration", calib, "-o", folder / "x.zarr", "--coarse-to-fine", bad)
+        code, out = run("reconstruct", capture, "--calibration", calib, "-o", folder / "x.zarr",
+                        "--coarse-to-fine", bad)
         assert code == 1 and "--coarse-to-fine" in out, out
 
 
@@ -185,7 +186,8 @@ def test_bench_runs_the_c2f_configuration(tmp_path):
 def test_the_default_on_10_cm_voxels_solves_the_whole_grid(small_capture):
     folder, capture, calib = small_capture
     volume = folder / "volume-default.zarr"
-    code, out = run("reconstruct", capture, "--calibration", calib, "-o", volume, "--max-iter", "3", "--irl1-rounds", "1")
+    code, out = run("reconstruct", capture, "--calibration", calib, "-o", volume, "--max-iter", "3",
+                    "--irl1-rounds", "1")
     assert code == 0, out
     store = open_store(volume)
     assert store.settings["model"]["coarse_factor"] == 0 and "coarse_to_fine" not in store.metadata

@@ -16,20 +16,22 @@ def bench(
                                    "points, admm, fbp)"),
     validation_dir: Path = typer.Option(None, "--validation-dir", help="validation: folder of SCENE.hdf5 and "
                                         "SCENE.truth.npz (default: ../shared/validation beside the checkout)"),
-    output: Path = typer.Option(Path("run/bench"), "-o", "--output", help="folder for the simulated stores and results"),
+    output: Path = typer.Option(Path("run/bench"), "-o", "--output",
+                                help="folder for the simulated stores and results"),
     configs: str = typer.Option(None, "--configs",
-                                help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp (baseline), "
-                                     "c2f (coarse-to-fine: solve at twice the voxel edge, then only near the coarse surface), "
-                                     "precond (full with --precondition); default full,prefactored,fast,fbp "
-                                     "(validation: default,points,admm,fbp, points = default with --orientation off; also wall1 = default with "
-                                     "--pixel-bin 1, pmd = the render measured by the paper rig's PMD sensor and reconstructed from C P)"),
+                                help="comma-separated: full, prefactored (tikhonov prefactor + P), fast (preset), fbp "
+                                     "(baseline), c2f (coarse-to-fine: solve at twice the voxel edge, then only near "
+                                     "the coarse surface), precond (full with --precondition); default "
+                                     "full,prefactored,fast,fbp (validation: default,points,admm,fbp, points = default "
+                                     "with --orientation off; also wall1 = default with --pixel-bin 1, pmd = the "
+                                     "render measured by the paper rig's PMD sensor and reconstructed from C P)"),
     scenes: str = typer.Option(None, "--scenes", help="comma-separated scenes (default: the workload's)"),
-    scaling: bool = typer.Option(False, "--scaling", metavar="", help="also time P against pixels, voxels and time bins"),
+    scaling: bool = typer.Option(False, "--scaling", metavar="",
+                                 help="also time P against pixels, voxels and time bins"),
 ):
     """Run a workload and print wall time (s), peak memory (MB), operator size and accuracy per configuration."""
-    from rich.table import Table
-
     from rich.console import Console
+    from rich.table import Table
 
     from nlospipe.cli.display import RichProgress
     from nlospipe.errors import SettingsError
@@ -49,16 +51,17 @@ def bench(
     png_path = output / workload / "bench.png"
     save(result, json_path, png_path)
     table = Table(title=f"nlospipe bench {workload} on {result.machine}")
-    for column in ("scene", "config", "prefactor s", "coarse s", "model s", "solve s", "peak MB", "P MB", "median m", "p90 m",
-                   "<=15 cm", "recall", "false pos", "albedo err"):
+    for column in ("scene", "config", "prefactor s", "coarse s", "model s", "solve s", "peak MB", "P MB", "median m",
+                   "p90 m", "<=15 cm", "recall", "false pos", "albedo err"):
         table.add_column(column, justify="right")
     for row in result.rows:
         m = row["metrics"]
         fmt = lambda v, spec: "-" if v is None or v != v else format(v, spec)  # noqa: E731
-        table.add_row(row["scene"], row["config"], fmt(row["seconds_prefactor"], ".1f"), fmt(row.get("seconds_coarse"), ".1f"),
-                      fmt(row["seconds_model"], ".1f"), fmt(row["seconds_solve"], ".1f"),
-                      fmt(row["peak_rss_mb"], ".0f"), fmt(row["operator_mb"], ".0f"), fmt(m.get("depth_median_m"), ".3f"),
-                      fmt(m.get("depth_p90_m"), ".3f"), fmt(m.get("within_15cm"), ".2f"), fmt(m.get("recall"), ".2f"),
+        table.add_row(row["scene"], row["config"], fmt(row["seconds_prefactor"], ".1f"),
+                      fmt(row.get("seconds_coarse"), ".1f"), fmt(row["seconds_model"], ".1f"),
+                      fmt(row["seconds_solve"], ".1f"), fmt(row["peak_rss_mb"], ".0f"), fmt(row["operator_mb"], ".0f"),
+                      fmt(m.get("depth_median_m"), ".3f"), fmt(m.get("depth_p90_m"), ".3f"),
+                      fmt(m.get("within_15cm"), ".2f"), fmt(m.get("recall"), ".2f"),
                       fmt(m.get("false_positive_rate"), ".2f"), fmt(m.get("albedo_rel_error"), ".3f"))
     console.print(table)
     bw = result.bandwidth
@@ -70,7 +73,8 @@ def bench(
             scale.add_column(column, justify="right")
         for r in result.scaling:
             scale.add_row(r["axis"], str(r["patches"]), str(r["voxels"]), str(r["time_bins"]), str(r["nnz"]),
-                          f"{r['matrix_mb']:.0f}", f"{r['build_s']:.2f}", f"{r['forward_s']:.3f}", f"{r['adjoint_s']:.3f}")
+                          f"{r['matrix_mb']:.0f}", f"{r['build_s']:.2f}", f"{r['forward_s']:.3f}",
+                          f"{r['adjoint_s']:.3f}")
         console.print(scale)
     console.print(f"wrote {json_path} and {png_path}")
 

@@ -69,7 +69,8 @@ def clean_cache(
     folders: Optional[list[Path]] = typer.Argument(None, help=DIRS_HELP),
     older_than: Optional[float] = typer.Option(None, "--older-than",
                                                help="also remove operators not written for this many days"),
-    everything: bool = typer.Option(False, "--all", metavar="", help="remove every cached operator (they are rebuilt on demand)"),
+    everything: bool = typer.Option(False, "--all", metavar="",
+                                    help="remove every cached operator (they are rebuilt on demand)"),
 ):
     """Remove temporaries left by interrupted writes (older than an hour) and damaged entries; with
     --older-than DAYS or --all also cached operators."""

@@ -7,7 +7,7 @@ from typing import Optional
 
 import typer
 
-from nlospipe.cli.common import OUTPUT_HELP, OVERWRITE_HELP, RIG_HELP, load_rig_option, user_errors, with_flag_names
+from nlospipe.cli.common import OUTPUT_HELP, RIG_HELP, load_rig_option, user_errors, with_flag_names
 
 
 @user_errors
@@ -45,15 +45,16 @@ def capture(
     port: Optional[str] = typer.Option(None, "--port", help="usb: serial port of the modulation unit (overrides "
                                                             "the profile)"),
     sim_fault: Optional[list[str]] = typer.Option(None, "--sim-fault",
-                                                  help="sim: inject a fault KIND\\[@AT]\\[xCOUNT], e.g. usb-disconnect@40, "
-                                                       "serial-timeout@10x5, short-frame@7, corrupt-header@7, "
-                                                       "usb-absent, serial-absent (see docs/devices.md)"),
-    resume: bool = typer.Option(False, "--resume", metavar="", help="continue the partial store at -o, or an interrupted "
-                                                        "--overwrite of it (same options); starts a new capture if "
-                                                        "there is none"),
+                                                  help="sim: inject a fault KIND\\[@AT]\\[xCOUNT], e.g. "
+                                                       "usb-disconnect@40, serial-timeout@10x5, short-frame@7, "
+                                                       "corrupt-header@7, usb-absent, serial-absent "
+                                                       "(see docs/devices.md)"),
+    resume: bool = typer.Option(False, "--resume", metavar="", help="continue the partial store at -o, or an "
+                                                        "interrupted --overwrite of it (same options); starts a new "
+                                                        "capture if there is none"),
     overwrite: bool = typer.Option(False, "--overwrite",
-                                   metavar="", help="replace an existing store at -o: the new capture is written beside it "
-                                        "(-o with '.new' appended) and replaces it only when complete"),
+                                   metavar="", help="replace an existing store at -o: the new capture is written "
+                                        "beside it (-o with '.new' appended) and replaces it only when complete"),
 ):
     """Sweep frequencies x phases (x shutters) on the devices and write each finished frequency at once.
 
@@ -61,8 +62,14 @@ def capture(
     """
     from nlospipe.cli.display import RichProgress, console
     from nlospipe.errors import SettingsError
-    from nlospipe.stages.capture import (CaptureInterrupted, CaptureSettings, preflight, run_capture, sim_devices,
-                                         usb_devices)
+    from nlospipe.stages.capture import (
+        CaptureInterrupted,
+        CaptureSettings,
+        preflight,
+        run_capture,
+        sim_devices,
+        usb_devices,
+    )
 
     if device not in ("sim", "usb"):
         raise SettingsError(f"--device must be 'sim' or 'usb', got {device!r}")

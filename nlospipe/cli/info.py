@@ -17,9 +17,8 @@ def info(
     as_json: bool = typer.Option(False, "--json", metavar="", help="print the provenance record as JSON"),
 ):
     """Print a readable summary of STORE and validate it (kind, schema, arrays, content checksum)."""
-    from rich.table import Table
-
     from rich.console import Console
+    from rich.table import Table
 
     console = Console(highlight=False)  # the summary is the command's output: stdout, so it can be piped
     from nlospipe.stores.store import open_store

@@ -85,8 +85,8 @@ def export_tal(
     output: Path = typer.Option(..., "-o", "--output", help="output y-tal capture file (.hdf5); refused if it "
                                 "exists, unless --overwrite"),
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help="replace an existing file (only after the new one "
-                                   "is complete)"),
+    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help="replace an existing file (only after the "
+                                   "new one is complete)"),
 ):
     """Export a transient store as a y-tal capture (HDF5; delta_t and t_start in metres of optical
     path, t_accounts_first_and_last_bounces false)."""

@@ -12,7 +12,8 @@ from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, use
 @user_errors
 def prefactor(
     capture: Path = typer.Argument(..., help="capture store (PMD measurements per pixel)"),
-    calibration: Path = typer.Option(..., "--calibration", help="calibration store (from 'nlospipe calibrate' or 'simulate correlation')"),
+    calibration: Path = typer.Option(..., "--calibration", help="calibration store (from 'nlospipe calibrate' or "
+                                                                "'simulate correlation')"),
     output: Path = typer.Option(..., "-o", "--output", help=OUTPUT_HELP),
     method: str = typer.Option("tikhonov", "--method", help="tikhonov (SVD, GCV-chosen lambda; default: its "
                                                              "weighted transient reconstructs as the joint C P solve, "
@@ -22,7 +23,8 @@ def prefactor(
     lambda_t: float = typer.Option(5.0, "--lambda-t", help="heide2013: weight of the temporal Huber prior"),
     lambda_s: float = typer.Option(0.3, "--lambda-s", help="heide2013: weight of the spatial Huber prior"),
     lambda_res: float = typer.Option(1.0, "--lambda-res", help="heide2013: weight of the data term (chi-square units)"),
-    huber: float = typer.Option(0.05, "--huber", help="heide2013: Huber threshold, in units of a typical transient peak"),
+    huber: float = typer.Option(0.05, "--huber",
+                                help="heide2013: Huber threshold, in units of a typical transient peak"),
     tol: float = typer.Option(1e-3, "--tol", help="heide2013: relative primal and dual residual to stop at"),
     tikhonov_lambda: float = typer.Option(None, "--tikhonov-lambda",
                                           help="tikhonov: lambda relative to the largest singular value of C "
@@ -38,22 +40,25 @@ def prefactor(
     from nlospipe.cli.display import RichProgress, console
     from nlospipe.errors import SettingsError
     from nlospipe.solvers.istep.heide2013 import Heide2013Settings
-    from nlospipe.stages.prefactor import PrefactorSettings, prefactor as run
+    from nlospipe.stages.prefactor import PrefactorSettings
+    from nlospipe.stages.prefactor import prefactor as run
 
     try:
         heide = Heide2013Settings(lambda_res, lambda_t, lambda_s, huber, iterations, tol)
     except ValueError as exc:
-        raise SettingsError(with_flag_names(str(exc), {"iterations": "--iterations", "lambda_res": "--lambda-res",
-                                                       "lambda_t": "--lambda-t", "lambda_s": "--lambda-s",
-                                                       "tol": "--tol", "the Huber threshold": "--huber (the Huber threshold)"})) from exc
+        raise SettingsError(with_flag_names(str(exc), {
+            "iterations": "--iterations", "lambda_res": "--lambda-res", "lambda_t": "--lambda-t",
+            "lambda_s": "--lambda-s", "tol": "--tol", "the Huber threshold": "--huber (the Huber threshold)"})) from exc
     try:
         settings = PrefactorSettings(method, tikhonov_lambda, tikhonov_rule, kaiser_beta, heide, geometry)
     except ValueError as exc:
         raise SettingsError(with_flag_names(str(exc), {"method": "--method", "tikhonov_lambda": "--tikhonov-lambda",
-                                                       "tikhonov_rule": "--tikhonov-rule", "kaiser_beta": "--kaiser-beta",
+                                                       "tikhonov_rule": "--tikhonov-rule",
+                                                       "kaiser_beta": "--kaiser-beta",
                                                        "geometry": "--geometry"})) from exc
     summary = run(capture, output, calibration, settings, overwrite, RichProgress())
-    state = "" if summary["converged"] is None else (", converged" if summary["converged"] else ", stopped at its iteration limit")
+    state = "" if summary["converged"] is None else (
+        ", converged" if summary["converged"] else ", stopped at its iteration limit")
     console.print(f"wrote transient store {summary['output']} ({summary['method']}: relative residual "
                   f"{summary['relative_residual']:.4g}, {summary['seconds']:.2f} s{state}, "
                   f"{summary['masked_pixels']} masked pixels)")

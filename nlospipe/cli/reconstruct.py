@@ -33,8 +33,11 @@ def reconstruct(
         None, "--cache-dir", help="folder of the operator cache (default: $NLOSPIPE_CACHE, else operators/ beside "
                                   "the input, else ~/.cache/nlospipe/operators when the input's folder is read-only; "
                                   "see 'nlospipe cache')"),
-    crop_time: bool = typer.Option(False, "--crop-time/--full-window", metavar="", help="drop time bins no path reaches (exact; measured: no faster, see docs/benchmarks.md)"),
-    prune: float = typer.Option(1e-3, "--prune", help="drop voxels whose strongest geometry weight g is below this fraction of the strongest in their depth layer (0: keep all)"),
+    crop_time: bool = typer.Option(False, "--crop-time/--full-window", metavar="",
+                                   help="drop time bins no path reaches (exact; measured: no faster, see "
+                                        "docs/benchmarks.md)"),
+    prune: float = typer.Option(1e-3, "--prune", help="drop voxels whose strongest geometry weight g is below this "
+                                                      "fraction of the strongest in their depth layer (0: keep all)"),
     coarse_to_fine: int = typer.Option(0, "--coarse-to-fine", help="N > 1: first solve with voxels N times the edge, "
                                        "then model only the fine voxels within 1.5 coarse voxels in depth of the "
                                        "coarse surface in the columns it detects; 1: off (whole grid); 0: auto, 2 "
@@ -47,20 +50,24 @@ def reconstruct(
                                    "for recovered and none for exact transients)"),
     time_blur: float = typer.Option(None, "--time-blur", help="transient input: FWHM (ns) of the Gaussian time blur "
                                     "after P; implies --time-model blur under auto (default width: the laser pulse)"),
-    whiten: float = typer.Option(3e-2, "--whiten", help="relative regularisation of the whitened C (capture input; 0: off)"),
+    whiten: float = typer.Option(3e-2, "--whiten",
+                                 help="relative regularisation of the whitened C (capture input; 0: off)"),
     tv_weight: float = typer.Option(None, "--tv", help="lambda of the TV prior, relative to ||A^T b||_inf "
                                     "(ADMM only; default 0.01)"),
     l1_weight: float = typer.Option(None, "--l1", help="theta of the weighted L1 prior, relative to ||A^T b||_inf "
                                     "(ADMM default 0.05; NNLS default 0, where it must be in [0, 1]: the weight on "
                                     "the column-normalised volume at which the empty volume is optimal is 1)"),
-    heightfield: bool = typer.Option(True, "--heightfield/--no-heightfield", metavar="", help="the omega height-field prior"),
+    heightfield: bool = typer.Option(True, "--heightfield/--no-heightfield", metavar="",
+                                     help="the omega height-field prior"),
     nonnegative: bool = typer.Option(True, "--nonnegative/--signed", metavar="", help="constrain v >= 0"),
     rounds: int = typer.Option(3, "--irl1-rounds", help="IRL1 re-weighting rounds (paper: 3)"),
     max_iter: int = typer.Option(None, "--max-iter", help="iterations at most: ADMM per IRL1 round (default 30), "
                                  "NNLS per solve (default 60; --facet-iter for the orientation pass)"),
-    precondition: bool = typer.Option(False, "--precondition/--no-precondition", metavar="", help="solve for the column-normalised "
-                                      "volume w = ||P e_j|| v / max ||P e_j|| (Jacobi preconditioning; see docs/reconstruct.md)"),
-    variant: str = typer.Option("exact", "--variant", help="exact (standard ADMM v-step, default) or linearized (paper Alg. 1)"),
+    precondition: bool = typer.Option(False, "--precondition/--no-precondition", metavar="", help="solve for the "
+                                      "column-normalised volume w = ||P e_j|| v / max ||P e_j|| (Jacobi "
+                                      "preconditioning; see docs/reconstruct.md)"),
+    variant: str = typer.Option("exact", "--variant",
+                                help="exact (standard ADMM v-step, default) or linearized (paper Alg. 1)"),
     solver_name: str = typer.Option("auto", "--solver", help="admm (the paper's ADMM + IRL1 and priors), nnls "
                                     "(non-negative least squares, FISTA) or auto: nnls where depth is sampled finer "
                                     "than the voxel edge (time-resolved transients), admm otherwise"),
@@ -94,7 +101,8 @@ def reconstruct(
     from nlospipe.errors import SettingsError
     from nlospipe.solvers.admm import ADMMSettings
     from nlospipe.solvers.nnls import NNLSSettings
-    from nlospipe.stages.reconstruct import ReconstructSettings, reconstruct as run
+    from nlospipe.stages.reconstruct import ReconstructSettings
+    from nlospipe.stages.reconstruct import reconstruct as run
 
     if kernel not in ("linear", "gaussian"):
         raise SettingsError(f"--kernel must be linear or gaussian, got {kernel!r}")
@@ -107,7 +115,8 @@ def reconstruct(
     if pixel_bin < 0:
         raise SettingsError("--pixel-bin must be 0 (auto) or positive")
     solver = ADMMSettings()
-    changes = {k: v for k, v in (("tv_weight", tv_weight), ("l1_weight", l1_weight), ("max_iter", max_iter)) if v is not None}
+    changes = {k: v for k, v in (("tv_weight", tv_weight), ("l1_weight", l1_weight), ("max_iter", max_iter))
+               if v is not None}
     nnls_changes = {k: v for k, v in (("l1_weight", l1_weight), ("max_iter", max_iter), ("facet_max_iter", facet_iter))
                     if v is not None}
     if solver_name != "nnls" and l1_weight is not None and l1_weight > 1:
@@ -123,7 +132,8 @@ def reconstruct(
     except ValueError as exc:
         raise SettingsError(with_flag_names(str(exc), {"max_iter": "--max-iter", "facet_max_iter": "--facet-iter",
                                                        "l1_weight": "--l1", "tv_weight": "--tv",
-                                                       "irl1_rounds": "--irl1-rounds", "variant": "--variant"})) from exc
+                                                       "irl1_rounds": "--irl1-rounds",
+                                                       "variant": "--variant"})) from exc
     if not 0 <= whiten < float("inf"):  # also refuses NaN
         raise SettingsError(f"--whiten must be a finite number >= 0, got {whiten}")
     if not 0 <= prune < 1:
@@ -136,7 +146,8 @@ def reconstruct(
                                    max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
                                    time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine,
                                    depth_substeps=depth_substeps, solver=solver_name, data_support=data_support,
-                                   noise_model=noise_model, orientation=orientation, cache_dir=str(cache_dir) if cache_dir is not None else None)
+                                   noise_model=noise_model, orientation=orientation,
+                                   cache_dir=str(cache_dir) if cache_dir is not None else None)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress(), nnls)
     console.print(f"wrote volume store {path}")
 
@@ -144,7 +155,8 @@ def reconstruct(
 @user_errors
 def render(
     volume: Path = typer.Argument(..., help="volume store"),
-    output: Path = typer.Option(..., "-o", "--output", help="folder for the figures: TIFF, PNG, PLY, and the volume as OME-Zarr and ImageJ TIFF"),
+    output: Path = typer.Option(..., "-o", "--output", help="folder for the figures: TIFF, PNG, PLY, and the volume as "
+                                                            "OME-Zarr and ImageJ TIFF"),
     threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
     relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),

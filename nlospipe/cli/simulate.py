@@ -150,7 +150,8 @@ def target(
     views: int = typer.Option(3, "--views", help="extra images of the board tilted towards the camera"),
     noise: float = typer.Option(0.01, "--noise", help="image noise (board 0.9, dots 0.1)"),
     seed: int = typer.Option(0, "--seed", help=SEED_HELP),
-    perturb: bool = typer.Option(True, "--perturb/--exact", metavar="", help="true camera = the rig's perturbed slightly, or exact"),
+    perturb: bool = typer.Option(True, "--perturb/--exact", metavar="",
+                                 help="true camera = the rig's perturbed slightly, or exact"),
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help="write into a non-empty folder"),
 ):
     """Synthetic images of a dot-grid target on the wall (and the laser spot) for calibrate --geometry."""

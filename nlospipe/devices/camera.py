@@ -59,8 +59,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nlospipe.devices.errors import (DeviceAbsentError, DeviceDisconnectedError, DeviceError, DeviceLimitError,
-                                     DeviceTimeoutError, FrameError, TransientDeviceError)
+from nlospipe.devices.errors import (
+    DeviceAbsentError,
+    DeviceDisconnectedError,
+    DeviceError,
+    DeviceLimitError,
+    DeviceTimeoutError,
+    FrameError,
+    TransientDeviceError,
+)
 from nlospipe.devices.profiles import CameraProfile
 
 PROTOCOL_VERSION = 1

@@ -9,7 +9,6 @@ them equal), so a driver also works with no file at all. See ``docs/devices.md``
 
 from __future__ import annotations
 
-
 from dataclasses import dataclass
 from pathlib import Path
 

@@ -39,7 +39,8 @@ def calibration_patch(rig: Rig, patch_px: int = PATCH_PX) -> CalibrationPatch:
     s = rig.settings
     cam = s.camera
     if not 1 <= patch_px <= min(cam.height_px, cam.width_px):
-        raise SettingsError(f"calibration patch of {patch_px} px does not fit the {cam.width_px} x {cam.height_px} image")
+        raise SettingsError(f"calibration patch of {patch_px} px does not fit the "
+                            f"{cam.width_px} x {cam.height_px} image")
     wall = wall_map(rig)
     r0, c0 = (cam.height_px - patch_px) // 2, (cam.width_px - patch_px) // 2
     region = (slice(r0, r0 + patch_px), slice(c0, c0 + patch_px))

@@ -21,7 +21,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class PinholeCamera:
-    """Intrinsics ``focal_px``, ``principal_px`` (cx, cy) and pose ``rotation`` (3 x 3, world to camera), ``centre`` (m)."""
+    """Intrinsics ``focal_px``, ``principal_px`` (cx, cy) and pose ``rotation`` (3 x 3, world to camera),
+    ``centre`` (m)."""
 
     focal_px: float
     principal_px: tuple[float, float]

@@ -14,7 +14,6 @@ from typing import Optional
 
 import numpy as np
 
-from nlospipe.errors import SettingsError
 from nlospipe.strict import field_spec, load_dataclass, load_toml_dataclass, to_plain
 
 Vec3 = tuple[float, float, float]
@@ -28,7 +27,8 @@ class WallSettings:
     normal: Vec3 = field_spec((0.0, 0.0, 1.0), length=3, doc="wall normal, pointing into the room")
     albedo: float = field_spec(0.8, lo=0.0, hi=1.0, lo_open=True, doc="diffuse albedo of the wall")
     measured_map: Optional[str] = field_spec(
-        None, doc="optional .npz with per-pixel 'points' and 'normals' (height, width, 3), path relative to the rig file")
+        None, doc="optional .npz with per-pixel 'points' and 'normals' (height, width, 3), path relative to "
+                  "the rig file")
 
     def __post_init__(self):
         if np.linalg.norm(self.normal) < 1e-9:
@@ -45,8 +45,10 @@ class CameraSettings:
     width_px: int = field_spec(lo=1, hi=4096)
     height_px: int = field_spec(lo=1, hi=4096)
     fov_deg: Optional[float] = field_spec(None, unit="deg", lo=0.1, hi=170.0, doc="horizontal field of view")
-    focal_px: Optional[float] = field_spec(None, unit="px", lo=0.0, lo_open=True, doc="focal length (alternative to fov_deg)")
-    principal_px: Optional[tuple[float, ...]] = field_spec(None, unit="px", length=2, doc="principal point (cx, cy); default image centre")
+    focal_px: Optional[float] = field_spec(None, unit="px", lo=0.0, lo_open=True,
+                                           doc="focal length (alternative to fov_deg)")
+    principal_px: Optional[tuple[float, ...]] = field_spec(None, unit="px", length=2,
+                                                           doc="principal point (cx, cy); default image centre")
     invalid_left: int = field_spec(0, unit="px", lo=0, hi=64)
     invalid_right: int = field_spec(0, unit="px", lo=0, hi=64)
     invalid_top: int = field_spec(0, unit="px", lo=0, hi=64)
@@ -112,7 +114,8 @@ class PMDSettings:
     time_bins: int = field_spec(lo=2, hi=100000)
     correlation: str = field_spec("measured", choices=("measured", "harmonic"),
                                   doc="simulator's correlation model: the measured matrix or a harmonic model")
-    correlation_file: Optional[str] = field_spec(None, doc=".npz with the measured correlation, relative to the rig file")
+    correlation_file: Optional[str] = field_spec(None,
+                                                 doc=".npz with the measured correlation, relative to the rig file")
 
     def __post_init__(self):
         if self.frequency_stop_mhz < self.frequency_start_mhz:

@@ -21,7 +21,6 @@ from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid  # noqa: F401  (re-exporte
 from nlospipe.rig.config import Rig
 
 
-
 def unit(vector) -> np.ndarray:
     vector = np.asarray(vector, dtype=np.float64)
     return vector / np.linalg.norm(vector, axis=-1, keepdims=True)
@@ -55,7 +54,8 @@ def valid_pixel_mask(rig: Rig) -> np.ndarray:
     """Boolean (height, width): False on the sensor's invalid border."""
     cam = rig.settings.camera
     mask = np.zeros((cam.height_px, cam.width_px), dtype=bool)
-    mask[cam.invalid_top : cam.height_px - cam.invalid_bottom, cam.invalid_left : cam.width_px - cam.invalid_right] = True
+    mask[cam.invalid_top : cam.height_px - cam.invalid_bottom,
+         cam.invalid_left : cam.width_px - cam.invalid_right] = True
     return mask
 
 
@@ -101,7 +101,8 @@ def wall_map(rig: Rig) -> WallMap:
         raise SettingsError("camera rays run parallel to the wall: check camera.look_at")
     distance = ((origin - position) @ normal) / denom
     if np.any(distance <= 0):
-        raise SettingsError("part of the camera's view does not meet the wall in front of it (check camera.fov_deg and look_at)")
+        raise SettingsError("part of the camera's view does not meet the wall in front of it "
+                            "(check camera.fov_deg and look_at)")
     points = position + distance[..., None] * rays
     normals = np.broadcast_to(normal, points.shape).copy()
     if (position - origin) @ normal < 0:
@@ -161,11 +162,11 @@ def path_length_m(laser_origin, laser_spot, points, wall_points, camera_position
 
     ``points`` (M, 3) and ``wall_points`` (N, 3) give an (N, M) array in metres.
     """
-    l0, l, c = (np.asarray(a, float) for a in (laser_origin, laser_spot, camera_position))
+    l0, spot, c = (np.asarray(a, float) for a in (laser_origin, laser_spot, camera_position))
     x = np.asarray(points, float)
     w = np.asarray(wall_points, float)
-    first = np.linalg.norm(l0 - l)
-    to_x = np.linalg.norm(x - l, axis=-1)
+    first = np.linalg.norm(l0 - spot)
+    to_x = np.linalg.norm(x - spot, axis=-1)
     x_to_w = np.linalg.norm(w[:, None, :] - x[None, :, :], axis=-1)
     w_to_c = np.linalg.norm(w - c, axis=-1)
     return first + to_x[None, :] + x_to_w + w_to_c[:, None]

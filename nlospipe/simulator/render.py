@@ -35,7 +35,8 @@ PAIRS_PER_CHUNK = 1 << 22
 
 @dataclass(frozen=True)
 class RenderGeometry:
-    """Wall samples (``wall_points``, ``wall_normals`` (N, 3)), per-pixel gain (N,), and the laser and camera (metres)."""
+    """Wall samples (``wall_points``, ``wall_normals`` (N, 3)), per-pixel gain (N,), and the laser and camera
+    (metres)."""
 
     wall_points: np.ndarray
     wall_normals: np.ndarray
@@ -85,7 +86,8 @@ def _deposit(times_ns: np.ndarray, weights: np.ndarray, rows: np.ndarray, n_rows
 
 def _pixel_chunk(geom: RenderGeometry, samples: SurfaceSamples, p0: int, p1: int, bins: FineBins,
                  light_term: np.ndarray, to_spot_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fine transient (p1 - p0, fine_count) of pixels p0..p1 (electrons per frame per sub-bin) and each pixel's total."""
+    """Fine transient (p1 - p0, fine_count) of pixels p0..p1 (electrons per frame per sub-bin) and each
+    pixel's total."""
     w = geom.wall_points[p0:p1]
     nw = geom.wall_normals[p0:p1]
     x = samples.points

@@ -2,8 +2,8 @@
 
 See ``docs/simulator.md`` for the physics and its derivation. All functions are pure
 given a seed: frequency ``f`` of a capture draws its noise from
-``streams.stream(seed, CAPTURE_NOISE, f)`` (:mod:`nlospipe.simulator.streams`), so any subset of frequencies can be re-simulated
-identically (a resumed capture equals an uninterrupted one).
+``streams.stream(seed, CAPTURE_NOISE, f)`` (:mod:`nlospipe.simulator.streams`), so any subset of frequencies can be
+re-simulated identically (a resumed capture equals an uninterrupted one).
 """
 
 from __future__ import annotations
@@ -13,12 +13,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlospipe.errors import SettingsError
+from nlospipe.rig.calibration_patch import calibration_patch
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import laser_spot_normal, volume_grid, wall_map
 from nlospipe.scenes.catalog import build_scene
 from nlospipe.scenes.surfaces import SurfaceSamples
 from nlospipe.scenes.truth import ground_truth
-from nlospipe.rig.calibration_patch import calibration_patch
 from nlospipe.simulator import streams
 from nlospipe.simulator.noise import TapModel, read_out
 from nlospipe.simulator.radiometry import ambient_electrons, signal_constant, vignetting

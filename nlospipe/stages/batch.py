@@ -36,9 +36,10 @@ import json
 import subprocess
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import tomllib
 
 from nlospipe.errors import PARENT_PID_VARIABLE, SettingsError
 
@@ -183,8 +184,9 @@ def _plan(name, source, calibration, truth, stages, settings, folder: Path, cach
         if calibration is None:
             raise SettingsError(f"capture {name!r}: prefactor needs a calibration (manifest 'calibration')")
         out = folder / "transient.zarr"
-        task.steps.append(Step("prefactor", ["prefactor", str(current), "--calibration", str(calibration), "-o", str(out),
-                                             "--overwrite", *_flags(settings.get("prefactor"), "prefactor", base)],
+        task.steps.append(Step("prefactor", ["prefactor", str(current), "--calibration", str(calibration),
+                                             "-o", str(out), "--overwrite",
+                                             *_flags(settings.get("prefactor"), "prefactor", base)],
                                out, [current, calibration]))
         current, kind = out, "transient"
     volume = folder / "volume.zarr"
@@ -195,7 +197,8 @@ def _plan(name, source, calibration, truth, stages, settings, folder: Path, cach
         reads = [current] + ([calibration] if kind == "capture" else [])
         task.steps.append(Step("reconstruct", ["reconstruct", str(current), *extra, "-o", str(volume), "--overwrite",
                                                "--cache-dir", str(cache_dir),
-                                               *_flags(settings.get("reconstruct"), "reconstruct", base)], volume, reads))
+                                               *_flags(settings.get("reconstruct"), "reconstruct", base)],
+                               volume, reads))
     if "reconstruct" not in stages and ("render" in stages or "evaluate" in stages) and not volume.exists():
         raise SettingsError(f"capture {name!r}: {' and '.join(s for s in ('render', 'evaluate') if s in stages)} "
                             f"read(s) {str(volume)!r}, which does not exist and which no listed stage writes; "
@@ -207,8 +210,8 @@ def _plan(name, source, calibration, truth, stages, settings, folder: Path, cach
     if "evaluate" in stages:
         metrics = folder / "metrics.json"
         task.steps.append(Step("evaluate", ["evaluate", str(volume), "--truth", str(truth), "--json",
-                                            *_flags(settings.get("evaluate"), "evaluate", base)], metrics, [volume, truth],
-                               stdout_to=metrics))
+                                            *_flags(settings.get("evaluate"), "evaluate", base)],
+                               metrics, [volume, truth], stdout_to=metrics))
     return task
 
 

@@ -31,7 +31,7 @@ import multiprocessing as mp
 import platform
 import resource
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -97,9 +97,9 @@ def filtered_backprojection(data_op, data: np.ndarray) -> np.ndarray:
 def _run_config(args) -> dict:
     """Child process: one configuration on one capture; returns timings, memory, operator size, metrics."""
     config, capture, calibration, out_dir, voxel, pixel_bin = args
+    from nlospipe.solvers.admm import solve_irl1
     from nlospipe.stages.evaluate import compare, truth_for
     from nlospipe.stages.reconstruct import coarse_to_fine, load_problem, rig_of
-    from nlospipe.solvers.admm import solve_irl1
     from nlospipe.stores.store import open_store
 
     rig = rig_of(open_store(capture))
@@ -138,7 +138,8 @@ def _run_config(args) -> dict:
     op_info = problem.info["operator"]
     t_coarse = 0.0 if coarse is None else coarse.record["seconds"]
     return {"config": config, "seconds_prefactor": t_prefactor, "seconds_coarse": t_coarse,
-            "seconds_model": t_model - t_prefactor - t_coarse, "coarse_to_fine": None if coarse is None else coarse.record,
+            "seconds_model": t_model - t_prefactor - t_coarse,
+            "coarse_to_fine": None if coarse is None else coarse.record,
             "seconds_solve": t_solve, "seconds_total": t_model + t_solve, "iterations": iterations,
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
             "operator_nnz": op_info.get("nnz"), "operator_mb": (op_info.get("estimated_bytes") or 0) / 1e6,
@@ -256,8 +257,8 @@ def measure_bandwidth(workload: str = "paper", repeats: int = 5, progress=QUIET)
 def bandwidth_lines(bw: dict) -> list[str]:
     """Human-readable lines of a ``bandwidth`` record (GB/s, ms, ratios to the copy reference)."""
     lines = [f"memory bandwidth: copy {bw['copy_gb_s']:.1f} GB/s (numpy, 1 thread "
-             f"{bw.get('copy_numpy_gb_s', bw['copy_gb_s']):.1f}; threaded {bw.get('copy_threaded_gb_s', float('nan')):.1f}, "
-             f"{bw.get('threads', '?')} threads)"]
+             f"{bw.get('copy_numpy_gb_s', bw['copy_gb_s']):.1f}; threaded "
+             f"{bw.get('copy_threaded_gb_s', float('nan')):.1f}, {bw.get('threads', '?')} threads)"]
     for name in ("forward", "adjoint"):
         line = (f"  P {name:7s} ours {bw[f'{name}_s'] * 1e3:6.1f} ms {bw[f'{name}_gb_s']:5.1f} GB/s "
                 f"({bw[f'{name}_ratio']:.0%} of copy)")
@@ -272,7 +273,7 @@ def _operator_for(rig_path: str, voxel, pixel_bin, time_bins=None):
     from nlospipe.rig.config import load_rig
     from nlospipe.rig.geometry import volume_grid
     from nlospipe.stages import model
-    from nlospipe.transport.operator import build_sparse, SparseTransport
+    from nlospipe.transport.operator import SparseTransport, build_sparse
 
     rig = load_rig(ROOT / rig_path)
     grid = volume_grid(rig, voxel)

@@ -160,7 +160,8 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
     estimate = cf.estimate_correlation(samples, freqs, len(phases), pmd.time_ns, pmd.time_step_ns, settings.model)
     seconds = time.perf_counter() - t0
     rejected = np.flatnonzero(samples.rejected)
-    row_names = [f"{freqs[m // len(phases)]:g} MHz / {phases[m % len(phases)]:g} deg" for m in range(len(samples.rejected))]
+    row_names = [f"{freqs[m // len(phases)]:g} MHz / {phases[m % len(phases)]:g} deg"
+                 for m in range(len(samples.rejected))]
     if len(rejected):
         listed = "; ".join(f"{row_names[m]}: {samples.reasons[m]}" for m in rejected[:10])
         more = f" (and {len(rejected) - 10} more)" if len(rejected) > 10 else ""

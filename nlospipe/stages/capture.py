@@ -36,12 +36,18 @@ import numpy as np
 
 from nlospipe.devices.camera import FRAME_PERIOD_MAX_US, Roi, difference_images
 from nlospipe.devices.errors import DeviceError, DeviceLimitError
-from nlospipe.devices.modulation import (check_frequency, check_shutter, duty_cycle, frame_period_for_duty,
-                                         phase_word, phase_word_delay_ns)
+from nlospipe.devices.modulation import (
+    check_frequency,
+    check_shutter,
+    duty_cycle,
+    frame_period_for_duty,
+    phase_word,
+    phase_word_delay_ns,
+)
 from nlospipe.errors import OutputExistsError, SettingsError, StoreError, Terminated
 from nlospipe.progress import QUIET
-from nlospipe.rig.compare import DATA_SECTIONS, rig_differences
 from nlospipe.rig.calibration_patch import calibration_patch, sweep_delays_ns
+from nlospipe.rig.compare import DATA_SECTIONS, rig_differences
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import volume_grid, wall_map
 from nlospipe.stores.inplace import Planned, create_in_place, reopen_in_place, take_lock
@@ -579,7 +585,10 @@ class _Loop:
         for array in (mean, variance, index):
             array[:, invalid] = 0
         sat[:, invalid] = False
-        move = lambda a: np.moveaxis(a, 0, -1)  # (P, H, W) -> (H, W, P)
+
+        def move(a):  # (P, H, W) -> (H, W, P)
+            return np.moveaxis(a, 0, -1)
+
         writer.write("measurements", (slice(None), slice(None), fi), move(mean))
         writer.write("variance", (slice(None), slice(None), fi), move(variance))
         writer.write("saturated", (slice(None), slice(None), fi), move(sat))

@@ -72,7 +72,8 @@ def compare(volume: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray, truth_
                  "empty_columns": int(empty.sum())}
     found = occupied & maps.detected
     signed_found = maps.peak_depth_m[found] - truth_depth[found]
-    out["recall_10cm"] = float((np.abs(signed_found) <= GOOD_DEPTH_M).sum() / occupied.sum()) if occupied.any() else math.nan
+    out["recall_10cm"] = (float((np.abs(signed_found) <= GOOD_DEPTH_M).sum() / occupied.sum()) if occupied.any()
+                          else math.nan)
     out["false_positive_rate"] = float(maps.detected[empty].mean()) if empty.any() else math.nan
     out["depth_signed_median_m"] = float(np.median(signed_found)) if found.any() else math.nan
     if occupied.any():

@@ -148,7 +148,8 @@ def _compare_with_rig(rig: Rig, points: np.ndarray) -> dict:
     diff = diff[np.isfinite(diff)]
     if not len(diff):
         return {}
-    return {"wall_shift_vs_rig_median_mm": float(1000 * np.median(diff)), "wall_shift_vs_rig_max_mm": float(1000 * diff.max())}
+    return {"wall_shift_vs_rig_median_mm": float(1000 * np.median(diff)),
+            "wall_shift_vs_rig_max_mm": float(1000 * diff.max())}
 
 
 def calibrate_geometry(rig: Rig, path: str | Path, progress=QUIET) -> GeometryResult:
@@ -212,7 +213,8 @@ def calibrate_geometry(rig: Rig, path: str | Path, progress=QUIET) -> GeometryRe
             uv, spot = locate_spot(read_image(base / settings.images.spot), camera, placement.origin, placement.normal)
             arrays["laser_spot"] = spot
             meta.update(spot_image_uv=uv.tolist(), laser_spot_m=spot.tolist(),
-                        laser_spot_shift_vs_rig_mm=float(1000 * np.linalg.norm(spot - np.asarray(rig.settings.laser.spot))))
+                        laser_spot_shift_vs_rig_mm=float(
+                            1000 * np.linalg.norm(spot - np.asarray(rig.settings.laser.spot))))
             progress.note(f"laser spot at image ({uv[0]:.2f}, {uv[1]:.2f}) px -> wall point "
                           f"({spot[0]:.4f}, {spot[1]:.4f}, {spot[2]:.4f}) m")
     if settings.measured.wall_points is not None:

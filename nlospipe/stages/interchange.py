@@ -475,7 +475,8 @@ def import_tal(path: str | Path, output: str | Path, volume, voxel_size_m: float
     order = np.lexsort((pixel_index[:, 1], pixel_index[:, 0]))  # row-major pixel order, as every store
     step_ns = step_m / C_LIGHT_M_PER_NS
     metadata = {
-        "method": "exact", "source": "tal", "calibrated_units": False, "source_file": str(path.resolve()), "source_checksum": file_sha256(path),
+        "method": "exact", "source": "tal", "calibrated_units": False, "source_file": str(path.resolve()),
+        "source_checksum": file_sha256(path),
         "scene_info": capture.scene_info, "h_format": "T_Sx_Sy" if capture.grid_shape else "T_Si",
         "grid_shape_sx_sy": list(capture.grid_shape) if capture.grid_shape else None,
         "native_delta_t_m": capture.delta_t_m, "t_start_m": capture.t_start_m,
@@ -518,15 +519,16 @@ def export_tal(store_path: str | Path, output: str | Path, overwrite: bool = Fal
     """Write a ``transient`` store as a y-tal capture (``t_accounts_first_and_last_bounces`` False).
 
     ``T_Sx_Sy`` when the samples fill a rectangle of the camera image at least 2 x 2
-    (:func:`_tal_order`), else ``T_Si`` in store order. Each sample is rebinned from the store's total-path axis onto tal's
-    axis, shifted by its own ``|l - l0| + |w - c|``; ``delta_t`` is the store's step times c.
+    (:func:`_tal_order`), else ``T_Si`` in store order. Each sample is rebinned from the store's total-path axis
+    onto tal's axis, shifted by its own ``|l - l0| + |w - c|``; ``delta_t`` is the store's step times c.
     Volume stores are refused: y-tal defines no file for reconstructions.
     """
     store = open_store(store_path)
     label = f"store {str(store.path)!r}"
     if store.kind == "volume":
         raise NlosError(f"{label} is a volume store: y-tal has no file format for reconstructions, so export tal "
-                        f"writes transient stores only (nlospipe render writes a volume as TIFF, PNG, PLY, OME-Zarr and ImageJ TIFF)")
+                        "writes transient stores only "
+                        "(nlospipe render writes a volume as TIFF, PNG, PLY, OME-Zarr and ImageJ TIFF)")
     if store.kind != "transient":
         hint = "; pre-factor it first (nlospipe prefactor)" if store.kind == "capture" else ""
         raise NlosError(f"{label} is a {store.kind!r} store; export tal writes transient stores{hint}")

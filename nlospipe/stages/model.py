@@ -36,9 +36,15 @@ from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import WallMap, laser_spot_normal, valid_pixel_mask, wall_map
 from nlospipe.simulator.radiometry import signal_constant, vignetting
+from nlospipe.transport.operator import (
+    ProceduralTransport,
+    SparseTransport,
+    TimeBins,
+    TransportGeometry,
+    build_sparse,
+    estimate_sparse_bytes,
+)
 from nlospipe.transport.support_kernels import geometry_reach
-from nlospipe.transport.operator import (ProceduralTransport, SparseTransport, TimeBins, TransportGeometry,
-                                         build_sparse, estimate_sparse_bytes)
 
 
 @dataclass(frozen=True)

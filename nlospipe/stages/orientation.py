@@ -27,8 +27,8 @@ on the four validation renders (one pass, ``S = 2``; docs/reconstruct.md): tilte
 0.65 / 0.135 (recall at 10 cm / false positives) to 0.79 / 0.090, with the signed median depth
 error -5.2 to -3.0 cm. Boards and letters gained recall (0.87 to 0.93, 0.94 to 0.96) and false
 positives (0.075 to 0.097, 0.118 to 0.138); sphere 0.78 / 0.017 became 0.80 / 0.019. A pass
-where no column has a slope is skipped (it would only add the facets' cosines and samples). The window, jump and clip were
-chosen on the same renders (a 5 x 5 window with a 15 cm jump left tilted unchanged), so those
+where no column has a slope is skipped (it would only add the facets' cosines and samples). The window, jump and
+clip were chosen on the same renders (a 5 x 5 window with a 15 cm jump left tilted unchanged), so those
 numbers are not an independent test of these constants. The band and the 200 iterations (session 7)
 took the sum of recall minus false positives over the four scenes from 3.14 to 3.32 (tilted
 0.94 / 0.046, boards 0.91 / 0.050; docs/reconstruct.md item 6), chosen on the same renders. One

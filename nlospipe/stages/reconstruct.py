@@ -31,7 +31,6 @@ from nlospipe.stages.surface import DEFAULT_RELATIVE, detection_threshold
 from nlospipe.stores.store import Store, check_output_path, create_store, open_store
 from nlospipe.transport.operator import TransportGeometry
 
-
 TIME_MODELS = ("auto", "weighted", "response", "blur", "none")
 SOLVERS = ("auto", "admm", "nnls")
 
@@ -671,7 +670,8 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     problem = load_problem(input_path, calibration_path,
                            replace(settings, voxel_size_m=coarse_edge, pixel_bin=pixel_bin, coarse_factor=1,
                                    depth_substeps=1, solver="admm"), progress)  # the coarse solve is ADMM's
-    with progress.task(f"coarse solve ({coarse_edge * 100:g} cm voxels)", total=solver.irl1_rounds * solver.max_iter) as advance:
+    with progress.task(f"coarse solve ({coarse_edge * 100:g} cm voxels)",
+                       total=solver.irl1_rounds * solver.max_iter) as advance:
         result = solve_irl1(problem.data_op, problem.data, solver, callback=lambda record: advance(1),
                             column_norms=problem.column_norms)
     seed = refine.SEED_FRACTION * refine.DEFAULT_THRESHOLD  # in the units of v: calibrated data
@@ -696,7 +696,8 @@ def relative_residual(problem: Problem, volume: np.ndarray) -> float:
     b_norm = float(np.linalg.norm(data))
     if b_norm == 0:
         return float("nan")
-    return float(np.linalg.norm(problem.data_op.forward(np.asarray(volume, np.float32)).astype(np.float64) - data)) / b_norm
+    return float(np.linalg.norm(
+        problem.data_op.forward(np.asarray(volume, np.float32)).astype(np.float64) - data)) / b_norm
 
 
 def _solve(method: str, problem: Problem, solver: ADMMSettings, nnls: NNLSSettings, coarse: CoarseStage | None,

@@ -124,8 +124,9 @@ def _write_figures(store, volume_path, grid: VoxelGrid, out: Path, threshold: fl
     anything = np.ones_like(confident)
     _figure(out / "depth_peak.png", _image(maps.peak_depth_m), confident, grid, "depth from wall (m)",
             "depth of the strongest peak", depth_limits)
-    _figure(out / "depth_expected.png", _image(maps.expected_depth_m), anything & np.isfinite(_image(maps.expected_depth_m)),
-            grid, "depth from wall (m)", "expected depth", depth_limits)
+    _figure(out / "depth_expected.png", _image(maps.expected_depth_m),
+            anything & np.isfinite(_image(maps.expected_depth_m)), grid, "depth from wall (m)", "expected depth",
+            depth_limits)
     top = float(np.percentile(maps.albedo[maps.detected], 99)) if maps.detected.any() else 1.0
     calibrated = bool(store.metadata.get("calibrated_units", True))
     _figure(out / "albedo.png", _image(maps.albedo), confident, grid,

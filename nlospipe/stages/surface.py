@@ -50,7 +50,8 @@ def default_detection(calibrated_units: bool) -> tuple[float | None, float]:
     return (DEFAULT_THRESHOLD, DEFAULT_RELATIVE) if calibrated_units else (None, DEFAULT_RELATIVE)
 
 
-def volume_detection(store, threshold: float | None = None, relative: float | None = None) -> tuple[float | None, float]:
+def volume_detection(store, threshold: float | None = None,
+                     relative: float | None = None) -> tuple[float | None, float]:
     """The detection a volume store is read with: ``threshold`` when given, else ``relative`` when
     given, else :func:`default_detection` of the units its input recorded (metadata
     ``calibrated_units``, true unless an import said otherwise)."""

@@ -119,8 +119,13 @@ def _run_config(args) -> dict:
     config, transient, calibration = args
     from nlospipe.stages.bench import filtered_backprojection
     from nlospipe.stages.evaluate import compare, truth_for
-    from nlospipe.stages.reconstruct import (ReconstructSettings, choose_solver, load_problem, relative_residual,
-                                             solve_problem)
+    from nlospipe.stages.reconstruct import (
+        ReconstructSettings,
+        choose_solver,
+        load_problem,
+        relative_residual,
+        solve_problem,
+    )
     from nlospipe.stages.surface import default_detection
     from nlospipe.stores.store import open_store
 

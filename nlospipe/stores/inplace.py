@@ -44,8 +44,19 @@ import numpy as np
 
 from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.stores.schema import KINDS, ArraySpec
-from nlospipe.stores.store import (RECORD_KEY, Store, _fill_value, _replace, _spec_for, build_record,
-                                   check_output_path, combined_checksum, jsonable, now_utc, open_store)
+from nlospipe.stores.store import (
+    RECORD_KEY,
+    Store,
+    _fill_value,
+    _replace,
+    _spec_for,
+    build_record,
+    check_output_path,
+    combined_checksum,
+    jsonable,
+    now_utc,
+    open_store,
+)
 
 DONE = "done"
 """Name of the bool array, one entry per slice of the progress axis, that marks committed slices."""

@@ -29,10 +29,12 @@ KINDS: dict[str, dict[str, ArraySpec]] = {
         "measurements": ArraySpec(("y", "x", "frequency", "phase"), "float32", "DN",
                                   "PMD difference image (tap A - tap B), averaged over frames"),
         "variance": ArraySpec(("y", "x", "frequency", "phase"), "float32", "DN^2",
-                              "variance of one frame's measurement: sample variance for 2-16 frames, the noise model's otherwise"),
+                              "variance of one frame's measurement: sample variance for 2-16 frames, "
+                              "the noise model's otherwise"),
         "valid": ArraySpec(("y", "x"), "bool", "", "pixel sees a wall point and is not an invalid border pixel"),
         "saturated": ArraySpec(("y", "x", "frequency", "phase"), "bool", "",
-                               "a tap reached ADC full scale in some frame (above 16 frames: predicted within 3 sigma)"),
+                               "a tap reached ADC full scale in some frame "
+                               "(above 16 frames: predicted within 3 sigma)"),
         "frequencies_mhz": ArraySpec(("frequency",), "float64", "MHz", "modulation frequency of each row"),
         "phases_deg": ArraySpec(("phase",), "float64", "deg", "phase offset of each measurement"),
     },

@@ -41,8 +41,8 @@ import shutil
 import sys
 import uuid
 from contextlib import contextmanager
-from glob import escape as glob_escape
 from dataclasses import dataclass
+from glob import escape as glob_escape
 from pathlib import Path
 from typing import Iterator
 

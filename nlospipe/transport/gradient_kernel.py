@@ -140,7 +140,8 @@ class ResidualGradientKernel:
         if x_active.size != self.active.size:
             raise ValueError(f"ResidualGradientKernel: x has {x_active.size} entries, the matrix has "
                              f"{self.active.size} active columns")
-        b = np.zeros(self.shape[0], np.float32) if b is None else np.ascontiguousarray(np.asarray(b, np.float32).ravel())
+        b = (np.zeros(self.shape[0], np.float32) if b is None
+             else np.ascontiguousarray(np.asarray(b, np.float32).ravel()))
         if b.size != self.shape[0]:
             raise ValueError(f"ResidualGradientKernel: b has {b.size} entries, matrix has {self.shape[0]} rows")
         if weights is None:

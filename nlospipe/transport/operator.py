@@ -58,7 +58,6 @@ from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.solvers.linop import Linop, MatrixLinop
 from nlospipe.transport.kernels import _LAUNCH_LOCK, CsrKernel, transpose_in_row_order
 
-
 KERNELS = ("linear", "gaussian")
 GAUSSIAN_TRUNCATION_SIGMAS = 3.0
 _FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
@@ -112,7 +111,8 @@ def _frozen_array(value, name: str, shape: tuple, dtype=np.float64) -> np.ndarra
 def _unit_rows(arr: np.ndarray, name: str, atol: float = 1e-6) -> None:
     norms = np.linalg.norm(np.atleast_2d(arr), axis=-1)
     if np.any(np.abs(norms - 1.0) > atol):
-        raise ValueError(f"{name} must be unit vectors (|norm - 1| <= {atol}); worst norm {norms.flat[np.argmax(np.abs(norms - 1))]:.6g}")
+        raise ValueError(f"{name} must be unit vectors (|norm - 1| <= {atol}); worst norm "
+                         f"{norms.flat[np.argmax(np.abs(norms - 1))]:.6g}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -270,8 +270,8 @@ class _Precomputed:
         x = geom.grid.centres().reshape(-1, 3)[self.cols]  # (M_act, 3)
         self.x = x
         self.x_sq = np.einsum("ij,ij->i", x, x)
-        l = geom.laser_spot
-        d_lx = x - l
+        spot = geom.laser_spot
+        d_lx = x - spot
         self.r_l = np.sqrt(np.einsum("ij,ij->i", d_lx, d_lx))  # |l - x|
         cos_l = np.clip(d_lx @ geom.laser_normal / np.where(self.r_l > 0, self.r_l, 1.0), 0.0, None)
         cos_l[self.r_l == 0] = 0.0
@@ -285,7 +285,7 @@ class _Precomputed:
         self.w_sq = np.einsum("ij,ij->i", w, w)
         self.w_dot_nw = np.einsum("ij,ij->i", w, nw)
         # per-pixel path constant |l0 - l| + |w - c|
-        self.path_const = float(np.linalg.norm(geom.laser_origin - l)) + np.linalg.norm(
+        self.path_const = float(np.linalg.norm(geom.laser_origin - spot)) + np.linalg.norm(
             w - geom.camera_position, axis=1)
         self.n_taps = 2 if geom.kernel == "linear" else _gaussian_taps(geom)
 
@@ -830,7 +830,7 @@ def brute_force_transient(geom: TransportGeometry, v: np.ndarray) -> np.ndarray:
     t0, step, T = geom.bins.start_ns, geom.bins.step_ns, geom.bins.count
     mask = geom.active_mask()
     l0 = [float(a) for a in geom.laser_origin]
-    l = [float(a) for a in geom.laser_spot]
+    spot = [float(a) for a in geom.laser_spot]
     nl = [float(a) for a in geom.laser_normal]
     c = [float(a) for a in geom.camera_position]
     out = np.zeros((geom.n_pixels, T))
@@ -858,9 +858,9 @@ def brute_force_transient(geom: TransportGeometry, v: np.ndarray) -> np.ndarray:
                     if not mask[iz, iy, ix] or v[iz, iy, ix] == 0.0:
                         continue
                     x = [ox + ix * dx, oy + iy * dy, oz + iz * dz]
-                    xl, xw = sub(x, l), sub(x, w)
+                    xl, xw = sub(x, spot), sub(x, w)
                     rl, rw = norm(xl), norm(xw)
-                    tau = (norm(sub(l0, l)) + rl + rw + norm(sub(w, c))) / geom.c_light
+                    tau = (norm(sub(l0, spot)) + rl + rw + norm(sub(w, c))) / geom.c_light
                     cos_l = max(0.0, dot(xl, nl) / rl)
                     cos_w = max(0.0, dot(xw, nw) / rw)
                     g = cos_l * cos_w / (rl**2 * rw**2)

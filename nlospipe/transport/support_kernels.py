@@ -67,7 +67,8 @@ def geometry_reach(x: np.ndarray, d1: np.ndarray, cos_l: np.ndarray, w: np.ndarr
 
 
 @njit(parallel=True, cache=True, nogil=True)
-def _data_votes(x, x_sq, d1, lit, w, w_sq, nw, w_dot_nw, fixed, c_light, t0, step, near, hits, seen):  # pragma: no cover
+def _data_votes(x, x_sq, d1, lit, w, w_sq, nw, w_dot_nw, fixed, c_light, t0, step, near, hits,
+                seen):  # pragma: no cover
     n_vox, n_pat = x.shape[0], w.shape[0]
     n_bins = near.shape[1]
     for j in prange(n_vox):
@@ -89,7 +90,8 @@ def _data_votes(x, x_sq, d1, lit, w, w_sq, nw, w_dot_nw, fixed, c_light, t0, ste
 
 
 def data_votes(x: np.ndarray, d1: np.ndarray, lit: np.ndarray, w: np.ndarray, nw: np.ndarray, fixed: np.ndarray,
-               c_light_m_per_ns: float, t0_ns: float, step_ns: float, near: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+               c_light_m_per_ns: float, t0_ns: float, step_ns: float,
+               near: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(hits, seen)`` per voxel (int64, (M,)) of the module docstring: voxels ``x`` (M, 3) with spot
     leg ``d1`` and ``lit`` (bool, lit by the spot); patches ``w``, ``nw`` (B, 3) with fixed legs
     ``fixed`` (B,); bins centred at ``t0_ns + k step_ns``; ``near`` (B, T) bool."""

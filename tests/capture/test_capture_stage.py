@@ -5,13 +5,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from capture_helpers import InterruptAt, run
-
 from nlospipe.devices.errors import DeviceAbsentError, DeviceError, DeviceLimitError
 from nlospipe.devices.profiles import ModulationProfile
 from nlospipe.rig.geometry import wall_map
 from nlospipe.simulator.noise import TapModel
-from nlospipe.stages.capture import (DATA_ARRAYS, CaptureInterrupted, CaptureSettings, average_frames, merge_exposures,
-                                     phase_groups, plan_capture)
+from nlospipe.stages.capture import (
+    DATA_ARRAYS,
+    CaptureInterrupted,
+    CaptureSettings,
+    average_frames,
+    merge_exposures,
+    phase_groups,
+    plan_capture,
+)
 from nlospipe.stores.store import open_store
 
 
@@ -196,7 +202,8 @@ def test_an_interrupted_overwrite_keeps_the_old_store_and_resume_replaces_it(rig
     old, _ = run(rig, tmp_path / "c.zarr", frames=2)
     old_id = open_store(tmp_path / "c.zarr").id
     run(rig, tmp_path / "clean.zarr")
-    with pytest.raises(CaptureInterrupted, match=r"(?s)c.zarr.new.*keeps 3 of 5.*same command and --resume in place of --overwrite.*previous store .* untouched"):
+    with pytest.raises(CaptureInterrupted, match=r"(?s)c.zarr.new.*keeps 3 of 5.*same command and --resume in place of "
+                                                 r"--overwrite.*previous store .* untouched"):
         run(rig, tmp_path / "c.zarr", overwrite=True, progress=InterruptAt(4))
     kept = open_store(tmp_path / "c.zarr", "capture", verify=True)      # the old capture, whole
     assert kept.id == old_id and kept.settings["frames"] == 2
@@ -331,7 +338,10 @@ def test_outlier_frames_are_rejected(rigs, tmp_path):
     assert open_store(tmp_path / "clean.zarr").array("acquisition/frames_rejected").sum() == 0
     assert glitch.array("acquisition/frames_rejected")[:, 0].tolist() == [0, 0, 1, 0, 0]
     valid = clean.array("valid")
-    error = lambda s: np.abs(s.array("measurements")[valid][:, 2, 0] - clean.array("measurements")[valid][:, 2, 0])
+
+    def error(s):
+        return np.abs(s.array("measurements")[valid][:, 2, 0] - clean.array("measurements")[valid][:, 2, 0])
+
     assert error(kept).mean() == pytest.approx(400 / frames, rel=0.05)     # the glitch, had it been kept
     assert error(glitch).mean() < 0.3 * 400 / frames
     assert np.array_equal(glitch.array("measurements")[:, :, 3], clean.array("measurements")[:, :, 3])

@@ -7,11 +7,11 @@ import subprocess
 import sys
 
 import pytest
+from nlospipe.stores.store import open_store
+
 from cli_runner import REPO as ROOT
 from cli_runner import SMALL_RIG as SMALL
 from cli_runner import invoke
-
-from nlospipe.stores.store import open_store
 
 
 def test_contract_capture_then_resume_then_info(tmp_path):
@@ -104,7 +104,6 @@ def test_contract_usb_without_hardware_fails_clearly(tmp_path):
 def test_usb_path_runs_the_same_driver_against_the_emulated_backend(tmp_path, rigs, monkeypatch):
     """``--device usb`` code path (usb_devices) with pyusb's find pointed at the emulator and the port at its URL."""
     import usb.core
-
     from nlospipe.devices.emulators.bench import scene_bench
     from nlospipe.stages.capture import CaptureSettings, run_capture, usb_devices
 
@@ -157,9 +156,9 @@ def test_saturation_is_reported_at_capture_and_at_reconstruct(tmp_path):
     """Room light bright enough to saturate about half the pixels: the capture warns and says how
     to avoid it, reconstruct says how many pixels it leaves out, and a capture saturated
     everywhere is refused by reconstruct with the cause (it said 'all zero')."""
-    from capture_helpers import write_rig
-
     import re
+
+    from capture_helpers import write_rig
 
     for irradiance in (0.42, 2.0):
         rig = write_rig(tmp_path, f"bright{irradiance}", irradiance_w_m2=irradiance)

@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
-
-from typer.testing import CliRunner
-
-from nlospipe.cli import app
-from nlospipe.stages.bench import filtered_backprojection
-from nlospipe.solvers.linop import MatrixLinop
 
 import numpy as np
+from nlospipe.cli import app
+from nlospipe.solvers.linop import MatrixLinop
+from nlospipe.stages.bench import filtered_backprojection
+from typer.testing import CliRunner
 
 
 def test_bench_small_writes_table_json_and_plot(tmp_path):

@@ -6,10 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from nlospipe.cli import app
 from nlospipe.stores.store import open_store
+from typer.testing import CliRunner
 
 RIGS = Path(__file__).resolve().parents[2] / "calib" / "rigs"
 SMALL, PAPER = RIGS / "small.toml", RIGS / "paper.toml"
@@ -25,7 +24,8 @@ def invoke(*args):
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("cli")
-    assert invoke("simulate", "calibration", "--rig", SMALL, "--frames", "500", "-o", root / "sweep.zarr").exit_code == 0
+    assert invoke("simulate", "calibration", "--rig", SMALL, "--frames", "500",
+                  "-o", root / "sweep.zarr").exit_code == 0
     assert invoke("simulate", "capture", "--rig", SMALL, "--frames", "10", "-o", root / "capture.zarr").exit_code == 0
     return root
 
@@ -37,7 +37,8 @@ def test_calibrate_prints_the_condition_number_and_the_spectrum(run):
     assert "wrote calibration store" in result.text and "0 rejected rows" in result.text
     store = open_store(run / "calib.zarr", "calibration", verify=True)
     assert store.settings["model"] == "measured"
-    harmonic = invoke("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", run / "calib-h.zarr", "--model", "harmonic")
+    harmonic = invoke("calibrate", run / "sweep.zarr", "--rig", SMALL, "-o", run / "calib-h.zarr",
+                      "--model", "harmonic")
     assert harmonic.exit_code == 0, harmonic.output
     h = open_store(run / "calib-h.zarr")
     np.testing.assert_array_equal(h.array("correlation"), h.array("correlation_harmonic"))
@@ -53,7 +54,8 @@ def test_prefactor_each_method(run, method, extra):
     assert result.exit_code == 0, result.output
     assert f"wrote transient store {out}" in result.text and "relative residual" in result.text
     if method == "heide2013":
-        assert "stopped at its iteration limit" in result.text and "stopped at its limit of 10 iterations" in result.text
+        assert ("stopped at its iteration limit" in result.text
+                and "stopped at its limit of 10 iterations" in result.text)
     store = open_store(out, "transient", verify=True)
     assert store.metadata["method"] == method and store.array("transient").shape == (374, 199)
     assert invoke("info", "--quick", out).exit_code == 0
@@ -121,7 +123,8 @@ def test_clear_errors_for_bad_input(run, tmp_path):
     result = invoke("prefactor", run / "capture.zarr", "-o", tmp_path / "t.zarr")     # --calibration is required
     assert result.exit_code == 2 and "Missing option '--calibration'" in result.text
     invoke("simulate", "correlation", "--rig", PAPER, "-o", tmp_path / "paper.zarr")
-    result = invoke("prefactor", run / "capture.zarr", "--calibration", tmp_path / "paper.zarr", "-o", tmp_path / "t.zarr")
+    result = invoke("prefactor", run / "capture.zarr", "--calibration", tmp_path / "paper.zarr",
+                    "-o", tmp_path / "t.zarr")
     assert result.exit_code == 1 and "mismatched rig" in result.text
 
 

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runner import SMALL_RIG, invoke
 import zarr
-
 from nlospipe.stores.store import open_store, set_read_verification
+
+from cli_runner import SMALL_RIG, invoke
 
 RIG = SMALL_RIG
 

@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 import pytest
-from cli_runner import SMALL_RIG, invoke
-
 from nlospipe.stores.store import create_store, open_store
+
+from cli_runner import SMALL_RIG, invoke
 
 RIG = SMALL_RIG
 
@@ -20,7 +20,8 @@ def made(tmp_path_factory):
     for scene in ("letters", "empty"):
         assert invoke("simulate", "capture", "--rig", RIG, "--scene", scene, "--frames", "10",
                       "-o", folder / f"{scene}.zarr").exit_code == 0
-    assert invoke("capture", "--rig", RIG, "--device", "sim", "--frames", "10", "-o", folder / "device.zarr").exit_code == 0
+    assert invoke("capture", "--rig", RIG, "--device", "sim", "--frames", "10",
+                  "-o", folder / "device.zarr").exit_code == 0
     assert invoke("simulate", "correlation", "--rig", RIG, "-o", folder / "cal.zarr").exit_code == 0
     return folder
 
@@ -36,7 +37,8 @@ def test_a_device_capture_at_a_shorter_shutter_is_scaled_to_the_rig_exposure(tmp
         '"../correlation/', f'"{RIG.parent.parent / "correlation"}/')
     rig = tmp_path / "bright.toml"
     rig.write_text(text)
-    assert invoke("capture", "--rig", rig, "--device", "sim", "--frames", "20", "-o", tmp_path / "d.zarr").exit_code == 0
+    assert invoke("capture", "--rig", rig, "--device", "sim", "--frames", "20",
+                  "-o", tmp_path / "d.zarr").exit_code == 0
     assert invoke("simulate", "capture", "--rig", rig, "--frames", "20", "-o", tmp_path / "s.zarr").exit_code == 0
     assert invoke("simulate", "correlation", "--rig", rig, "-o", tmp_path / "cal.zarr").exit_code == 0
     settings = replace(ReconstructSettings(), whiten=0.0)
@@ -50,7 +52,8 @@ def test_a_device_capture_at_a_shorter_shutter_is_scaled_to_the_rig_exposure(tmp
 
 def test_a_signal_free_capture_is_warned_about_by_prefactor_and_reconstruct(made, tmp_path):
     for scene, warned in (("empty", True), ("letters", False)):
-        for args in (("prefactor", made / f"{scene}.zarr", "--calibration", made / "cal.zarr", "-o", tmp_path / f"t-{scene}.zarr"),
+        for args in (("prefactor", made / f"{scene}.zarr", "--calibration", made / "cal.zarr",
+                      "-o", tmp_path / f"t-{scene}.zarr"),
                      ("reconstruct", made / f"{scene}.zarr", "--calibration", made / "cal.zarr",
                       "-o", tmp_path / f"v-{scene}.zarr", "--max-iter", "2", "--irl1-rounds", "1")):
             result = invoke(*args)
@@ -85,7 +88,6 @@ def test_evaluate_refuses_the_truth_of_another_rig(made, tmp_path):
     import shutil
 
     import zarr
-
     from nlospipe.stores.store import RECORD_KEY
 
     volume = tmp_path / "v.zarr"

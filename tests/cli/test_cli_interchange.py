@@ -6,8 +6,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from nlospipe.cli import app
 from nlospipe.formats.tal import TalCapture, read_tal, write_tal
 from nlospipe.grid import C_LIGHT_M_PER_NS
@@ -15,6 +13,7 @@ from nlospipe.rig.config import rig_from_dict
 from nlospipe.rig.geometry import volume_grid, wall_map
 from nlospipe.simulator.radiometry import vignetting
 from nlospipe.stores.store import create_store, open_store
+from typer.testing import CliRunner
 
 REPO = Path(__file__).resolve().parents[2]
 RIG = REPO / "calib" / "rigs" / "small.toml"
@@ -24,7 +23,9 @@ runner = CliRunner()
 SX, SY, BINS, DT, SPACING = 6, 4, 60, 0.01, 0.05
 SENSOR, LASER, SPOT = np.array([1.0, 0.0, 2.0]), np.array([1.1, 0.0, 2.0]), np.array([-0.5, 0.0, 0.0])
 VOLUME = "-0.6,-0.3,1.0,0.2,0.3,1.8"
-T_START = 2.4  # m: the window (24.1-26.5 ns of total path, with the bounces to and from the wall) holds paths through VOLUME (23.6-28.5 ns)
+# m: the window (24.1-26.5 ns of total path, with the bounces to and from the wall) holds paths through
+# VOLUME (23.6-28.5 ns)
+T_START = 2.4
 
 
 def invoke(*args):
@@ -81,7 +82,8 @@ def test_import_records_the_file_rig_and_the_pixel_layout(tmp_path):
     assert s.pmd.time_step_ns == pytest.approx(step_ns)
     np.testing.assert_array_equal(vignetting(rig), 1.0)
     meta = store.metadata
-    assert (meta["method"], meta["source"], meta["native_delta_t_m"], meta["t_start_m"]) == ("exact", "tal", DT, T_START)
+    assert ((meta["method"], meta["source"], meta["native_delta_t_m"], meta["t_start_m"])
+            == ("exact", "tal", DT, T_START))
     assert meta["t_accounts_first_and_last_bounces"] is False and meta["source_file"] == str(src.resolve())
     assert meta["scene_info"] == "scene: cubes\n" and meta["grid"] == volume_grid(rig).to_dict()
     # pixels in row-major order; column = x index, row 0 = the top (largest y), as the nominal camera sees it
@@ -283,9 +285,9 @@ def test_evaluate_at_another_voxel_size_reads_the_imported_truth_file(tmp_path):
     """A volume on other columns than the import's is scored against the truth file the import read
     (before: against a catalogue scene of the same name, silently); without that file, a clear
     error."""
+    from nlospipe.grid import VoxelGrid
     from nlospipe.stages.evaluate import evaluate
     from nlospipe.stages.interchange import truth_on_grid
-    from nlospipe.grid import VoxelGrid
 
     src, out, truth = tal_file(tmp_path / "a.hdf5"), tmp_path / "t.zarr", _truth_file(tmp_path / "truth.npz")
     assert import_tal(src, out, "--truth", truth).exit_code == 0

@@ -2,10 +2,9 @@
 
 import pytest
 import typer
-from typer.testing import CliRunner
-
 from nlospipe.cli.common import user_errors
 from nlospipe.errors import NlosError
+from typer.testing import CliRunner
 
 
 def test_bracketed_words_survive_in_error_messages():
@@ -31,12 +30,12 @@ def test_reconstruct_refuses_nonsense_sizes(tmp_path):
 
 
 def test_a_pixel_bin_larger_than_half_the_image_is_refused():
-    import pytest
+    from pathlib import Path
 
+    import pytest
     from nlospipe.errors import SettingsError
     from nlospipe.rig.config import load_rig
     from nlospipe.stages import model
-    from pathlib import Path
 
     rig = load_rig(Path(__file__).resolve().parents[2] / "calib" / "rigs" / "paper.toml")
     pixel_index, points, normals = model.valid_pixels(rig)
@@ -102,7 +101,6 @@ def test_flags_show_no_type_placeholder(command):
 
 def test_short_version_flag_and_shell_completion(monkeypatch):
     import typer.completion
-
     from nlospipe import __version__
     from nlospipe.cli import app
 

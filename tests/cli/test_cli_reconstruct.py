@@ -11,11 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
 from nlospipe.cli import app
 from nlospipe.stores.store import open_store
 from nlospipe.transport.facets import FACET_SAMPLES
+from typer.testing import CliRunner
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = str(ROOT / "calib" / "rigs" / "small.toml")
@@ -33,11 +32,13 @@ def run(*args):
 @pytest.fixture(scope="module")
 def stores(tmp_path_factory):
     folder = tmp_path_factory.mktemp("recon")
-    paths = {"transient": folder / "transient.zarr", "tilted": folder / "tilted.zarr", "capture": folder / "capture.zarr",
-             "calib": folder / "calib.zarr", "paper_calib": folder / "paper-calib.zarr"}
+    paths = {"transient": folder / "transient.zarr", "tilted": folder / "tilted.zarr",
+             "capture": folder / "capture.zarr", "calib": folder / "calib.zarr",
+             "paper_calib": folder / "paper-calib.zarr"}
     assert run("simulate", "transient", "--rig", SMALL, "--scene", "letters", "-o", paths["transient"])[0] == 0
     assert run("simulate", "transient", "--rig", SMALL, "--scene", "tilted", "-o", paths["tilted"])[0] == 0
-    assert run("simulate", "capture", "--rig", SMALL, "--scene", "letters", "--frames", "4", "-o", paths["capture"])[0] == 0
+    assert run("simulate", "capture", "--rig", SMALL, "--scene", "letters", "--frames", "4",
+               "-o", paths["capture"])[0] == 0
     assert run("simulate", "correlation", "--rig", SMALL, "-o", paths["calib"])[0] == 0
     assert run("simulate", "correlation", "--rig", PAPER, "-o", paths["paper_calib"])[0] == 0
     return folder, paths
@@ -209,7 +210,8 @@ def test_outputs_that_would_destroy_data_are_refused(stores, tmp_path):
     capture = open_store(paths["capture"]).record  # --overwrite onto another kind of store: a typo in -o
     code, out = run("reconstruct", paths["transient"], "-o", paths["capture"], "--overwrite", "--max-iter", "3")
     assert code == 1 and "holds a capture store, and this command writes a volume store" in out
-    code, out = run("simulate", "transient", "--rig", SMALL, "--scene", "letters", "-o", paths["capture"], "--overwrite")
+    code, out = run("simulate", "transient", "--rig", SMALL, "--scene", "letters", "-o", paths["capture"],
+                    "--overwrite")
     assert code == 1 and "holds a capture store, and this command writes a transient store" in out
     assert open_store(paths["capture"], verify=True).record == capture
     volume = tmp_path / "volume.zarr"
@@ -354,7 +356,8 @@ def _depth_maps_agree(a, b, settings, overlap=1.0):
     maps = [surface_maps(solve_problem(p, settings)[1].volume, p.grid, 0.1) for p in (a, b)]
     assert maps[0].detected.any()
     both = maps[0].detected & maps[1].detected
-    assert both.sum() >= overlap * (maps[0].detected | maps[1].detected).sum(), (both.sum(), (maps[0].detected | maps[1].detected).sum())
+    assert both.sum() >= overlap * (maps[0].detected | maps[1].detected).sum(), (
+        both.sum(), (maps[0].detected | maps[1].detected).sum())
     np.testing.assert_allclose(maps[1].peak_depth_m[both], maps[0].peak_depth_m[both], atol=0.01)
 
 

@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from cli_runner import SMALL_RIG, invoke
 import zarr
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
 from nlospipe.stores.store import RECORD_KEY
+
+from cli_runner import SMALL_RIG, invoke
 
 RIG = SMALL_RIG
 

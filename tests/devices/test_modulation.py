@@ -3,15 +3,22 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 
 import pytest
-
+import tomllib
 from nlospipe.devices.errors import DeviceAbsentError, DeviceLimitError, DeviceTimeoutError
-from nlospipe.devices.modulation import (check_duty_cycle, encode_frequency, encode_phase, encode_shutter,
-                                         frame_period_for_duty, phase_word, phase_word_delay_ns, tuned_frequency_mhz,
-                                         tuning_word)
+from nlospipe.devices.modulation import (
+    check_duty_cycle,
+    encode_frequency,
+    encode_phase,
+    encode_shutter,
+    frame_period_for_duty,
+    phase_word,
+    phase_word_delay_ns,
+    tuned_frequency_mhz,
+    tuning_word,
+)
 from nlospipe.devices.profiles import CameraProfile, ModulationProfile, find_profile, load_profile, profile_dict
 from nlospipe.errors import SettingsError
 

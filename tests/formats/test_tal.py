@@ -7,7 +7,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
-
 from nlospipe.errors import NlosError
 from nlospipe.formats.tal import TalCapture, read_tal, scene_name, write_tal
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
@@ -294,11 +293,13 @@ def test_real_file_first_arrivals_match_the_truth_surface(boards):
     surface = np.isfinite(truth["depth_m"])
     samples = np.stack([x[surface], y[surface], truth["depth_m"][surface]], axis=1)
     w = boards.sensor_points
-    shortest = (np.linalg.norm(boards.laser_spot - boards.laser_origin) + np.linalg.norm(w - boards.sensor_origin, axis=1)
+    shortest = (np.linalg.norm(boards.laser_spot - boards.laser_origin)
+                + np.linalg.norm(w - boards.sensor_origin, axis=1)
                 + (np.linalg.norm(samples - boards.laser_spot, axis=1)[None, :]
                    + np.linalg.norm(samples[None, :, :] - w[:, None, :], axis=2)).min(axis=1))
     native_first = np.argmax(boards.H > 0, axis=0)
-    into_bin = (shortest - (boards.t_start_m + native_first * boards.delta_t_m + boards.fixed_legs_m())) / boards.delta_t_m
+    into_bin = ((shortest - (boards.t_start_m + native_first * boards.delta_t_m + boards.fixed_legs_m()))
+                / boards.delta_t_m)
     assert into_bin.min() >= -1e-6 and into_bin.max() < 1 + TRUTH_SLACK_BINS, np.percentile(into_bin, [0, 50, 100])
     transient, start, step = to_common_axis(boards)
     first = np.argmax(transient > 0, axis=1)

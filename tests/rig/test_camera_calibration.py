@@ -11,16 +11,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
-
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.rig.camera_calibration import calibrate_camera, locate_spot
 from nlospipe.rig.camera_model import PinholeCamera, plane_wall_map
 from nlospipe.rig.geometry import wall_map
-from nlospipe.rig.targets import DotGrid, Placement, detect_dots, homography, apply_homography
+from nlospipe.rig.targets import DotGrid, Placement, apply_homography, detect_dots, homography
 from nlospipe.simulator.targets import render_dot_grid, render_spot, view_placements
 from nlospipe.stages.geometry_calibration import calibrate_geometry, load_geometry
 from nlospipe.stages.target_images import TargetImageSettings, write_target_images
+from scipy.spatial.transform import Rotation
 
 WALL = ([0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
 
@@ -65,7 +64,8 @@ def test_calibration_recovers_the_true_camera_and_wall_points(paper_rig):
     grid, placement = paper_target()
     wall_uv = detect_dots(render_dot_grid(camera, grid, placement, noise=0.01), grid)
     views = view_placements(placement, grid, camera.centre, 3, tilt_deg=20)
-    views_uv = [detect_dots(render_dot_grid(camera, grid, v, noise=0.01, seed=i + 1), grid) for i, v in enumerate(views)]
+    views_uv = [detect_dots(render_dot_grid(camera, grid, v, noise=0.01, seed=i + 1), grid)
+                for i, v in enumerate(views)]
     result = calibrate_camera(nominal, grid, placement, wall_uv, views_uv)
     assert result.estimate == "focal_principal" and result.success
     assert result.rms_all_px < 0.05

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from nlospipe.errors import SettingsError
 from nlospipe.rig.config import RigSettings, load_rig, rig_from_dict
 from nlospipe.strict import load_dataclass, to_plain
@@ -185,17 +184,21 @@ def test_choice_outside_the_allowed_strings_is_named(tmp_path):
 @pytest.mark.parametrize("edits, words", [
     ((("fov_deg = 24.56", "fov_deg = 24.56\nfocal_px = 50.0"),), "camera: give exactly one of fov_deg and focal_px"),
     ((("fov_deg = 24.56\n", ""),), "camera: give exactly one of fov_deg and focal_px"),
-    ((("frequency_stop_mhz = 120.0", "frequency_stop_mhz = 5.0"),), "pmd: frequency_stop_mhz must be >= frequency_start_mhz"),
-    ((("max_corner = [-0.1, 0.4, 2.5]", "max_corner = [-0.1, -0.5, 2.5]"),), "volume: max_corner must exceed min_corner"),
+    ((("frequency_stop_mhz = 120.0", "frequency_stop_mhz = 5.0"),),
+     "pmd: frequency_stop_mhz must be >= frequency_start_mhz"),
+    ((("max_corner = [-0.1, 0.4, 2.5]", "max_corner = [-0.1, -0.5, 2.5]"),),
+     "volume: max_corner must exceed min_corner"),
     ((("invalid_left = 1", "invalid_left = 23"),), "camera: invalid_left + invalid_right leave no valid column"),
-    ((('correlation_file = "../correlation/pmd_correlation_ubc.npz"\n', ""),), "pmd: correlation = 'measured' needs correlation_file"),
+    ((('correlation_file = "../correlation/pmd_correlation_ubc.npz"\n', ""),),
+     "pmd: correlation = 'measured' needs correlation_file"),
     ((("normal = [0.0, 0.0, 1.0]", "normal = [0.0, 0.0, 0.0]"),), "wall: normal must not be the zero vector"),
     ((("frequency_stop_mhz = 120.0", "frequency_stop_mhz = 117.0"),),
      "pmd: frequency_stop_mhz - frequency_start_mhz must be a whole number of frequency_step_mhz"),
     ((("up = [0.0, 1.0, 0.0]", "up = [0.0, 0.0, 0.0]"),), "camera: up must not be the zero vector"),
     ((("look_at = [0.0, 0.0, 0.0]", "look_at = [1.0, 0.0, 2.0]"),), "camera: look_at must differ from position"),
     ((("min_corner = [-0.9, -0.4, 1.5]", "min_corner = [-0.9, -0.4, -2.5]"),
-      ("max_corner = [-0.1, 0.4, 2.5]", "max_corner = [-0.1, 0.4, -1.5]")), "the hidden-volume box lies behind the wall"),
+      ("max_corner = [-0.1, 0.4, 2.5]", "max_corner = [-0.1, 0.4, -1.5]")),
+     "the hidden-volume box lies behind the wall"),
 ])
 def test_cross_field_checks_name_their_table(tmp_path, edits, words):
     assert words in load_error(edited_rig(tmp_path, *edits))

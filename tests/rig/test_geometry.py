@@ -6,11 +6,18 @@ import math
 
 import numpy as np
 import pytest
-
 from nlospipe.errors import SettingsError
 from nlospipe.rig.config import rig_from_dict
-from nlospipe.rig.geometry import (box_arrival_range_ns, camera_axes, path_length_m, pixel_rays, time_window_note,
-                                   valid_pixel_mask, volume_grid, wall_map)
+from nlospipe.rig.geometry import (
+    box_arrival_range_ns,
+    camera_axes,
+    path_length_m,
+    pixel_rays,
+    time_window_note,
+    valid_pixel_mask,
+    volume_grid,
+    wall_map,
+)
 
 
 def rig_with(base_rig, **sections):
@@ -154,12 +161,12 @@ def test_path_length_hand_example():
     w1 = (0, 3, 0), w2 = (4, 0, 0); c = (4, 3, 0): |w1 - c| = 4, |w2 - c| = 3.
     |x1 - w1| = 4, |x2 - w2| = 3, |x2 - w1| = |(4, -3, 3)| = sqrt(34), |x1 - w2| = |(-4, 3, 4)| = sqrt(41).
     """
-    l0, l, c = (0.0, 3.0, 4.0), (0.0, 0.0, 0.0), (4.0, 3.0, 0.0)
+    l0, spot, c = (0.0, 3.0, 4.0), (0.0, 0.0, 0.0), (4.0, 3.0, 0.0)
     x = np.array([[0.0, 3.0, 4.0], [4.0, 0.0, 3.0]])
     w = np.array([[0.0, 3.0, 0.0], [4.0, 0.0, 0.0]])
     expected = np.array([[5 + 5 + 4 + 4, 5 + 5 + math.sqrt(34) + 4],
                          [5 + 5 + math.sqrt(41) + 3, 5 + 5 + 3 + 3]])
-    got = path_length_m(l0, l, x, w, c)
+    got = path_length_m(l0, spot, x, w, c)
     assert got.shape == (2, 2)                   # (wall points, volume points)
     np.testing.assert_allclose(got, expected, rtol=1e-15)
 

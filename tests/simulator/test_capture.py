@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 from nlospipe.grid import C_LIGHT_M_PER_NS
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.rig.geometry import path_length_m, valid_pixel_mask, wall_map

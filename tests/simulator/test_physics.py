@@ -6,7 +6,6 @@ import math
 
 import numpy as np
 import pytest
-
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.scenes.surfaces import SurfaceSamples
 from nlospipe.simulator.radiometry import ambient_electrons, signal_constant, vignetting

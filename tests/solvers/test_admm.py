@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from nlospipe.grid import VoxelGrid
 from nlospipe.solvers.admm import ADMMSettings, HeightFieldADMM, solve_irl1
 from nlospipe.solvers.gradient import GradientXY

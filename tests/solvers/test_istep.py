@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.ndimage import gaussian_filter1d
-
 from nlospipe.simulator.rig_sim import true_correlation_matrix
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings, heide2013
 from nlospipe.solvers.istep.lin2014 import kaiser_window, lin2014
 from nlospipe.solvers.istep.tikhonov import tikhonov
 from nlospipe.transport.correlation import HarmonicCorrelation
+from scipy.ndimage import gaussian_filter1d
 
 ROWS, COLS = 6, 8
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
-
 from nlospipe.solvers.linop import (
     Adjoint,
     Compose,
@@ -143,8 +142,8 @@ def test_vstack_split(dtype):
     rng = np.random.default_rng(1)
     A = MatrixLinop(rand(rng, (6, 12), dtype), oshape=(2, 3), ishape=(3, 4), dtype=dtype)
     W = Multiply((3, 4), rand(rng, (3, 4), dtype), dtype)
-    I = Identity((3, 4), dtype)
-    V = Vstack([A, I, W])
+    eye = Identity((3, 4), dtype)
+    V = Vstack([A, eye, W])
     assert V.oshape == (6 + 12 + 12,) and V.ishape == (3, 4)
     x = rand(rng, (3, 4), dtype)
     blocks = V.split(V.forward(x))

@@ -4,12 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.optimize import minimize_scalar, nnls
-
 from nlospipe.solvers.istep.heide2013 import PairDifference, RowsTimesMatrix, TimeDifference, neighbour_pairs
 from nlospipe.solvers.linop import MatrixLinop, Vstack, dot_test
-from nlospipe.solvers.primal_dual import (ChambollePock, huber, prox_huber_conjugate,
-                                          prox_squared_distance_conjugate)
+from nlospipe.solvers.primal_dual import ChambollePock, huber, prox_huber_conjugate, prox_squared_distance_conjugate
+from scipy.optimize import minimize_scalar, nnls
 
 
 def test_huber_is_quadratic_then_linear_and_continuous():
@@ -31,7 +29,8 @@ def test_prox_of_the_squared_distance_conjugate_matches_brute_force():
     q, b, sigma, w = rng.normal(size=5), rng.normal(size=5), rng.uniform(0.1, 2, 5), 0.7
     got = prox_squared_distance_conjugate(sigma, q, b, w)
     for i in range(5):
-        brute = minimize_scalar(lambda p: 0.5 * (p - q[i]) ** 2 / sigma[i] + p * b[i] + p * p / (4 * w)).x
+        # the lambda is only called by minimize_scalar within this iteration, so reading i late is correct
+        brute = minimize_scalar(lambda p: 0.5 * (p - q[i]) ** 2 / sigma[i] + p * b[i] + p * p / (4 * w)).x  # noqa: B023
         assert got[i] == pytest.approx(brute, abs=1e-8)
 
 
@@ -53,8 +52,9 @@ def test_chambolle_pock_solves_nonnegative_least_squares_like_nnls():
     op = MatrixLinop(a, dtype=np.float64)
     tau = 1.0 / np.abs(a).sum(axis=0)
     sigma = 1.0 / np.abs(a).sum(axis=1)
-    solver = ChambollePock(op, lambda t, v: np.maximum(v, 0), lambda s, q: prox_squared_distance_conjugate(s, q, b, 0.5),
-                           tau, sigma, objective=lambda x, kx: 0.5 * np.sum((kx - b) ** 2), tol=1e-7, max_iter=20000)
+    solver = ChambollePock(op, lambda t, v: np.maximum(v, 0),
+                           lambda s, q: prox_squared_distance_conjugate(s, q, b, 0.5), tau, sigma,
+                           objective=lambda x, kx: 0.5 * np.sum((kx - b) ** 2), tol=1e-7, max_iter=20000)
     result = solver.run()
     expected, _ = nnls(a, b)
     assert result.converged and result.stopped == "converged"

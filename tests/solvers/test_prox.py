@@ -11,7 +11,6 @@ import itertools
 
 import numpy as np
 import pytest
-
 from nlospipe.solvers.prox import (
     project_heightfield,
     project_nonnegative,
@@ -167,7 +166,7 @@ def test_heightfield_structure(nonnegative):
 @pytest.mark.parametrize("nonnegative", [False, True])
 def test_heightfield_is_the_closest_candidate(nonnegative):
     rng = np.random.default_rng(5)
-    for trial in range(300):
+    for _ in range(300):
         nz = int(rng.integers(1, 6))
         p = rng.standard_normal(nz) + rng.choice([0.0, 1.0, -1.0])
         got = project_heightfield(p, nonnegative=nonnegative)

@@ -7,10 +7,10 @@ import shutil
 from pathlib import Path
 
 import pytest
-from cli_runner import SMALL_RIG, invoke
-
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.stages.batch import load_manifest
+
+from cli_runner import SMALL_RIG, invoke
 
 RIG = SMALL_RIG
 
@@ -88,7 +88,8 @@ def test_manifest_mistakes_are_refused_with_their_key(folder):
     for text, message in (("nonsense = 1\n[[captures]]\ninput = 'letters.zarr'", "unknown key"),
                           ("stages = ['paint']\n[[captures]]\ninput = 'letters.zarr'", "choose from"),
                           ("[[captures]]\ninput = 'nowhere.zarr'", "does not exist"),
-                          ("calibration = 'cal.zarr'\n[[captures]]\ninput = 'letters.zarr'\n[[captures]]\ninput = 'letters.zarr'", "two captures"),
+                          ("calibration = 'cal.zarr'\n[[captures]]\ninput = 'letters.zarr'\n"
+                           "[[captures]]\ninput = 'letters.zarr'", "two captures"),
                           ("", "names no [[captures]]"),
                           # batch's own options: an 'output' here sent a volume onto an existing store
                           ("stages = ['reconstruct']\n[settings.reconstruct]\noutput = 'other.zarr'\n[[captures]]\n"
@@ -102,8 +103,10 @@ def test_manifest_mistakes_are_refused_with_their_key(folder):
                            "input = 'letters.zarr'", "the stage is not in stages"),
                           ("captures = 'x'", "must be a list of [[captures]]"),
                           ("[[captures]]\ninput = 'letters.zarr'\ntruht = 'x'", "'truht']; a capture has 'input'"),
-                          ("[[captures]]\ninput = 'letters.zarr'\nname = '../../escape'", "must be a plain folder name"),
-                          ("[[captures]]\ninput = 'letters.zarr'\ncalibration = 5", "calibration = 5 must be a string")):
+                          ("[[captures]]\ninput = 'letters.zarr'\nname = '../../escape'",
+                           "must be a plain folder name"),
+                          ("[[captures]]\ninput = 'letters.zarr'\ncalibration = 5",
+                           "calibration = 5 must be a string")):
         path = folder / "bad.toml"
         path.write_text(text)
         with pytest.raises(SettingsError, match=message.replace("[", r"\[")):
@@ -115,7 +118,8 @@ def test_a_setting_the_stage_does_not_take_is_refused_before_any_stage_runs(fold
     the earlier stages run (they would take the time, then the late stage would fail), naming
     the section and the option; nothing is written."""
     for section, message in (("[settings.evaluate]\nrelativ = 0.3", "[settings.evaluate]: No such option: --relativ"),
-                             ("[settings.render]\nthreshold = 'high'", "[settings.render]: Invalid value for '--threshold'"),
+                             ("[settings.render]\nthreshold = 'high'",
+                              "[settings.render]: Invalid value for '--threshold'"),
                              ("[settings.prefactor]\nmethod = 'tikhonov'\nlambda = 2",
                               "[settings.prefactor]: No such option: --lambda")):
         path = folder / "late-typo.toml"

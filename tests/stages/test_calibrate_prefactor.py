@@ -7,15 +7,19 @@ import shutil
 import numpy as np
 import pytest
 import zarr
-
 from nlospipe.errors import NlosError, StoreError
 from nlospipe.simulator.rig_sim import true_correlation_matrix
+from nlospipe.solvers.istep.heide2013 import Heide2013Settings
 from nlospipe.stages.calibrate import CalibrateSettings, calibrate
 from nlospipe.stages.prefactor import PrefactorSettings, prefactor
-from nlospipe.stages.simulate import (SceneSettings, write_calibration_capture, write_capture, write_true_calibration,
-                                      write_true_transient)
+from nlospipe.stages.simulate import (
+    SceneSettings,
+    write_calibration_capture,
+    write_capture,
+    write_true_calibration,
+    write_true_transient,
+)
 from nlospipe.stages.target_images import TargetImageSettings, write_target_images
-from nlospipe.solvers.istep.heide2013 import Heide2013Settings
 from nlospipe.stores.store import open_store
 
 FAST_HEIDE = PrefactorSettings("heide2013", heide=Heide2013Settings(iterations=10))

@@ -2,10 +2,17 @@
 
 import numpy as np
 import pytest
-
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.stages.data_support import (MIN_QUIET_BINS, OUTLIER_FACTOR, background, data_support,
-                                          data_support_fine, robust_peak, signal_level, tolerance_bins)
+from nlospipe.stages.data_support import (
+    MIN_QUIET_BINS,
+    OUTLIER_FACTOR,
+    background,
+    data_support,
+    data_support_fine,
+    robust_peak,
+    signal_level,
+    tolerance_bins,
+)
 from nlospipe.transport.operator import TimeBins, TransportGeometry, build_sparse
 
 LASER, SPOT, CAMERA, NORMAL = (np.array(v, float) for v in ([1.1, 0, 2.0], [-0.7, 0, 0], [1.0, 0, 2.0], [0, 0, 1.0]))

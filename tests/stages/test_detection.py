@@ -1,17 +1,15 @@
 """Detection that follows the data (relative threshold), the user-facing metrics, and depth substeps."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
-
 from nlospipe.grid import VoxelGrid
 from nlospipe.rig.config import load_rig
 from nlospipe.rig.geometry import auto_depth_substeps, volume_grid
 from nlospipe.stages.evaluate import compare, same_columns
 from nlospipe.stages.surface import detection_threshold, surface_maps
-
-from pathlib import Path
 
 RIGS = Path(__file__).resolve().parents[2] / "calib" / "rigs"
 GRID = VoxelGrid((0.0, 0.0, 1.0), (0.05, 0.05, 0.05), (10, 6, 8))

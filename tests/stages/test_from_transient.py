@@ -6,7 +6,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.simulator import from_transient

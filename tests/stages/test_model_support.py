@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-
 from nlospipe.rig.config import load_rig
 from nlospipe.rig.geometry import volume_grid
 from nlospipe.stages import model
@@ -60,8 +59,9 @@ def test_a_box_that_reaches_the_wall_keeps_its_far_voxels():
     far = VoxelGrid(grid.origin, grid.voxel_size, grid.shape)
     dz = grid.voxel_size[2]
     near_layers = int(round((grid.origin[2] - 0.5 * dz) / dz))
+    # the same layers, plus those down to the wall
     reaching = VoxelGrid((grid.origin[0], grid.origin[1], 0.5 * dz), grid.voxel_size,
-                         (nz + near_layers, grid.shape[1], grid.shape[2]))  # the same layers, plus those down to the wall
+                         (nz + near_layers, grid.shape[1], grid.shape[2]))
     alone = model.support(rig, patches, far, time_ns, crop_time=False, prune=1e-3)
     with_wall = model.support(rig, patches, reaching, time_ns, crop_time=False, prune=1e-3)
     kept_alone = np.ones(far.shape, bool) if alone.active is None else alone.active
@@ -74,7 +74,6 @@ def test_column_norms_of_a_sparse_operator_are_exact():
     """The numba column sums (model.column_norms) against scipy's, on a random CSR matrix."""
     import numpy as np
     import scipy.sparse as sp
-
     from nlospipe.stages.model import column_norms
     from nlospipe.transport.operator import SparseTransport
 

@@ -4,7 +4,6 @@ column norms the solvers normalise with."""
 import numpy as np
 import pytest
 import scipy.sparse as sp
-
 from nlospipe.solvers.linop import MatrixLinop
 from nlospipe.stages.model import column_norms
 from nlospipe.stages.noise_weights import FLOOR_RELATIVE, poisson_weights, resolve_noise_model
@@ -40,7 +39,8 @@ def test_smoothing_keeps_the_weights_from_following_the_noise():
     noisy = rng.poisson(clean * 50) / 50.0
     # on the plateau the raw samples scatter by ~14 %; the smoothed weights by much less
     plateau = slice(125, 175)
-    assert np.std(poisson_weights(noisy)[0, plateau]) < 0.5 * np.std(poisson_weights(noisy, smooth_bins=1e-3)[0, plateau])
+    assert (np.std(poisson_weights(noisy)[0, plateau])
+            < 0.5 * np.std(poisson_weights(noisy, smooth_bins=1e-3)[0, plateau]))
 
 
 def test_data_without_signal_get_uniform_weights():

@@ -8,11 +8,11 @@ import time
 from pathlib import Path
 
 import pytest
-from cli_runner import SMALL_RIG, invoke
-
 from nlospipe.errors import NlosError
 from nlospipe.stages import operator_cache
 from nlospipe.stages.operator_cache import CACHE_ENV, resolve_cache_dir
+
+from cli_runner import SMALL_RIG, invoke
 
 RIG = SMALL_RIG
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from nlospipe.grid import VoxelGrid
 from nlospipe.stages.orientation import resolve_orientation, surface_band, surface_slopes, voxel_slopes
 from nlospipe.stages.surface import SurfaceMaps, surface_maps
@@ -47,8 +46,10 @@ def test_lone_columns_get_no_slope_and_steep_slopes_are_clipped():
 
 
 def test_every_voxel_takes_its_columns_slope():
-    gx = np.zeros((20, 20)); gx[3, 4] = 0.5
-    gy = np.zeros((20, 20)); gy[3, 4] = -0.2
+    gx = np.zeros((20, 20))
+    gx[3, 4] = 0.5
+    gy = np.zeros((20, 20))
+    gy[3, 4] = -0.2
     active = np.ravel_multi_index(([0, 7, 9], [3, 3, 0], [4, 4, 0]), GRID.shape)
     np.testing.assert_array_equal(voxel_slopes(gx, gy, GRID, active), [[0.5, -0.2], [0.5, -0.2], [0, 0]])
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-
 from nlospipe.solvers.linop import dot_test
 from nlospipe.stages.reconstruct import CorrelationLinop, time_blur_matrix
 

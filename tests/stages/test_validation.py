@@ -9,7 +9,6 @@ set is benchmarked, not tested, to keep CI short.
 
 import numpy as np
 import pytest
-
 from nlospipe.solvers.nnls import solve_nnls
 from nlospipe.stages.bench import filtered_backprojection
 from nlospipe.stages.evaluate import compare, truth_for

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from nlospipe.errors import NlosError
 from nlospipe.simulator import rig_sim
 from nlospipe.simulator.noise import TapModel

@@ -5,7 +5,6 @@ import math
 
 import numpy as np
 import pytest
-
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.transport.facets import FacetBudgetError, build_facet_sparse, facet_normals
 from nlospipe.transport.operator import TimeBins, TransportGeometry

@@ -4,7 +4,6 @@ import numba
 import numpy as np
 import pytest
 import scipy.sparse as sp
-
 from nlospipe.solvers.linop import Compose, MatrixLinop, Multiply
 from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
 from nlospipe.solvers.power import operator_norm_squared

@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 import pytest
-
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.solvers.linop import dot_test
 from nlospipe.transport.operator import (
@@ -405,7 +404,8 @@ def test_build_sparse_chunk_sizes_agree_and_report_progress():
     ref = build_sparse(geom, chunk_pixels=15)
     for chunk in (1, 4, 6):
         calls = []
-        mat = build_sparse(geom, chunk_pixels=chunk, progress=lambda d, t: calls.append((d, t)))
+        # build_sparse calls progress synchronously, before it returns, so the late-bound calls is this iteration's
+        mat = build_sparse(geom, chunk_pixels=chunk, progress=lambda d, t: calls.append((d, t)))  # noqa: B023
         assert (mat != ref).nnz == 0
         n_chunks = -(-15 // chunk)
         assert len(calls) == n_chunks and calls[-1] == (15, 15)
@@ -602,7 +602,8 @@ def test_the_directly_built_transpose_equals_the_transpose_of_p(window):
     np.testing.assert_array_equal(got.data, want.data)
     op = SparseTransport(geom)
     y = np.random.default_rng(4).standard_normal(op.oshape).astype(np.float32)
-    np.testing.assert_allclose(op.adjoint(y).ravel(), matrix.T @ y.ravel(), rtol=1e-4, atol=1e-5 * np.abs(matrix.data).max())
+    np.testing.assert_allclose(op.adjoint(y).ravel(), matrix.T @ y.ravel(), rtol=1e-4,
+                               atol=1e-5 * np.abs(matrix.data).max())
     with pytest.raises(ValueError, match="no compiled transpose"):
         build_linear_transpose(make_geom("gaussian", bins=WINDOWS[window], wall_points=_wall_points(5, 4)))
 

@@ -1,7 +1,6 @@
 """The compiled support passes (transport/support_kernels.py) against plain numpy over every pair."""
 
 import numpy as np
-
 from nlospipe.grid import C_LIGHT_M_PER_NS
 from nlospipe.transport.support_kernels import data_votes, geometry_reach
 

@@ -149,7 +149,7 @@ class CalibrationSource(_Source):
         per_frame = reference_exposure_us / (sensor.integration_time_ms * 1000.0)
         self.ambient = (ambient_electrons(rig) * vignetting(rig) * per_frame if ambient else np.zeros(self.shape))
         self.ambient = np.where(valid_pixel_mask(rig), self.ambient, 0.0)
-        (r0, r1), (c0, c1) = self.patch.rows, self.patch.cols
+        (r0, _), (c0, _) = self.patch.rows, self.patch.cols
         rows, cols = np.nonzero(self.patch.inside)
         self._rows, self._cols = rows + r0, cols + c0
         self.signal = np.zeros(self.shape)

@@ -108,7 +108,8 @@ class TimeDifference(Linop):
 
 
 class PairDifference(Linop):
-    """``(D u)_{p,t} = w (u_{b_p,t} - u_{a_p,t})`` for pixel pairs ``(a_p, b_p)`` (each pixel at most once in ``a`` and in ``b``)."""
+    """``(D u)_{p,t} = w (u_{b_p,t} - u_{a_p,t})`` for pixel pairs ``(a_p, b_p)`` (each pixel at most once in
+    ``a`` and in ``b``)."""
 
     def __init__(self, a: np.ndarray, b: np.ndarray, n: int, t: int, weight: float, dtype=np.float32):
         super().__init__((len(a), t), (n, t), dtype)

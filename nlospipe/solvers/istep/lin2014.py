@@ -21,7 +21,8 @@ On the measured band ``f_0 .. f_max`` (spacing ``df``; nothing below ``f_0``: ze
 
 .. math::
 
-    i(t_k) \approx 2\,\Delta t\,\Delta f \sum_j W(f_j)\,\operatorname{Re}[\hat I_{f_j} e^{-i w_j (t_k - t_\mathrm{ref})}],
+    i(t_k) \approx 2\,\Delta t\,\Delta f
+    \sum_j W(f_j)\,\operatorname{Re}[\hat I_{f_j} e^{-i w_j (t_k - t_\mathrm{ref})}],
 
 the band-limited inverse (``dt`` the bin width, ns; ``df`` in GHz) with the Kaiser window
 ``W(f) = I0(beta sqrt(1 - (f / f_max)^2)) / I0(beta)`` tapering towards ``f_max``. A spike of
