@@ -21,6 +21,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+
 from nlospipe.grid import C_LIGHT_M_PER_NS
 from nlospipe.stages.interchange import import_tal
 from nlospipe.stages.reconstruct import ReconstructSettings, load_problem, time_blur_matrix

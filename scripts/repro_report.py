@@ -17,9 +17,10 @@ import json
 from pathlib import Path
 
 import numpy as np
+
 from nlospipe.grid import VoxelGrid
+from nlospipe.reconstruction.surface import surface_maps, volume_detection
 from nlospipe.stages.evaluate import GOOD_DEPTH_M, truth_for
-from nlospipe.stages.surface import surface_maps, volume_detection
 from nlospipe.stores.store import open_store
 
 EXPERIMENTS = {

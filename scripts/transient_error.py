@@ -15,8 +15,9 @@ from __future__ import annotations
 import sys
 
 import numpy as np
-from nlospipe.stores.store import open_store
 from scipy.ndimage import gaussian_filter1d
+
+from nlospipe.stores.store import open_store
 
 
 def metrics(path: str) -> dict:

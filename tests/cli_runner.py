@@ -5,8 +5,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from nlospipe.cli import app
 from typer.testing import CliRunner
+
+from nlospipe.cli import app
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL_RIG = REPO / "calib" / "rigs" / "small.toml"

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from nlospipe.rig.config import load_rig
 
 REPO_ROOT = Path(__file__).resolve().parent.parent

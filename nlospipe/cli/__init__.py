@@ -14,10 +14,12 @@ from nlospipe.cli import bench as _bench
 from nlospipe.cli import cache as _cache
 from nlospipe.cli import calibrate as _calibrate
 from nlospipe.cli import capture as _capture
+from nlospipe.cli import evaluate as _evaluate
 from nlospipe.cli import info as _info
 from nlospipe.cli import interchange as _interchange
 from nlospipe.cli import prefactor as _prefactor
 from nlospipe.cli import reconstruct as _reconstruct
+from nlospipe.cli import render as _render
 from nlospipe.cli import simulate as _simulate
 
 app = typer.Typer(
@@ -33,8 +35,8 @@ app.add_typer(_interchange.import_app, name="import")
 app.add_typer(_interchange.export_app, name="export")
 app.add_typer(_cache.app, name="cache")
 app.command("reconstruct")(_reconstruct.reconstruct)
-app.command("render")(_reconstruct.render)
-app.command("evaluate")(_reconstruct.evaluate)
+app.command("render")(_render.render)
+app.command("evaluate")(_evaluate.evaluate)
 app.command("info")(_info.info)
 app.command("bench")(_bench.bench)
 app.command("batch")(_batch.batch)

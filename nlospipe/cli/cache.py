@@ -18,7 +18,7 @@ DIRS_HELP = ("cache folders (default: $NLOSPIPE_CACHE, ~/.cache/nlospipe/operato
 
 def _dirs(folders: Optional[list[Path]]) -> list[Path]:
     from nlospipe.errors import NlosError
-    from nlospipe.stages.operator_cache import default_dirs
+    from nlospipe.reconstruction.operator_cache import default_dirs
 
     if not folders:
         return default_dirs()
@@ -43,12 +43,12 @@ def list_cache(folders: Optional[list[Path]] = typer.Argument(None, help=DIRS_HE
     from rich.table import Table
 
     from nlospipe.cli.display import console
-    from nlospipe.stages.operator_cache import list_entries
+    from nlospipe.reconstruction.operator_cache import list_entries
 
     dirs = _dirs(folders)
     entries = list_entries(dirs)
     if not entries:
-        from nlospipe.stages.operator_cache import default_dirs_text
+        from nlospipe.reconstruction.operator_cache import default_dirs_text
 
         searched = ", ".join(map(str, dirs)) if folders else default_dirs_text()
         console.print(f"no cached operators in {searched}")
@@ -76,7 +76,7 @@ def clean_cache(
     --older-than DAYS or --all also cached operators."""
     from nlospipe.cli.display import console
     from nlospipe.errors import SettingsError
-    from nlospipe.stages.operator_cache import clean
+    from nlospipe.reconstruction.operator_cache import clean
 
     if older_than is not None and older_than < 0:
         raise SettingsError(f"--older-than must be >= 0 days, got {older_than}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from pathlib import Path
 
 import typer
@@ -77,3 +78,21 @@ OUTPUT_HELP = "output store folder (zarr); refused if it exists, unless --overwr
 NO_VERIFY_HELP = ("do not check each input array against the checksum its store recorded as it is read "
                   "(on by default; a mismatch is refused and names the array)")
 OVERWRITE_HELP = "replace an existing output store (only after the new one is complete)"
+
+
+THRESHOLD_HELP = ("absolute detection threshold on a column's peak value (albedo x covered fraction; a white "
+                  "board filling a voxel face reads about 0.8 on a calibrated rig); default 0.1 for volumes in "
+                  "calibrated units (PMD rigs)")
+RELATIVE_HELP = ("relative detection threshold: a column is detected when its peak value reaches this fraction "
+                 "of the volume's reference (the 99th percentile of the column peaks); default 0.2 for volumes "
+                 "of data in arbitrary units (imported renders); ignored with --threshold")
+
+
+def check_detection(threshold: float | None, relative: float | None) -> None:
+    """Refuse a detection threshold ``--threshold`` below 0 or not finite, and ``--relative`` outside (0, 1]."""
+    from nlospipe.errors import SettingsError
+
+    if threshold is not None and not (math.isfinite(threshold) and threshold >= 0):
+        raise SettingsError(f"--threshold must be a number >= 0, got {threshold}")
+    if relative is not None and not (0 < relative <= 1):
+        raise SettingsError(f"--relative must be in (0, 1], got {relative}")

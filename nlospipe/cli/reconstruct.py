@@ -1,22 +1,13 @@
-"""``nlospipe reconstruct``, ``render`` and ``evaluate``."""
+"""``nlospipe reconstruct``: a capture (with its calibration) or a transient -> a volume store."""
 
 from __future__ import annotations
 
-import json
-import math
 from pathlib import Path
 from typing import Optional
 
 import typer
 
 from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, user_errors, with_flag_names
-
-THRESHOLD_HELP = ("absolute detection threshold on a column's peak value (albedo x covered fraction; a white "
-                  "board filling a voxel face reads about 0.8 on a calibrated rig); default 0.1 for volumes in "
-                  "calibrated units (PMD rigs)")
-RELATIVE_HELP = ("relative detection threshold: a column is detected when its peak value reaches this fraction "
-                 "of the volume's reference (the 99th percentile of the column peaks); default 0.2 for volumes "
-                 "of data in arbitrary units (imported renders); ignored with --threshold")
 
 
 @user_errors
@@ -150,78 +141,3 @@ def reconstruct(
                                    cache_dir=str(cache_dir) if cache_dir is not None else None)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress(), nnls)
     console.print(f"wrote volume store {path}")
-
-
-@user_errors
-def render(
-    volume: Path = typer.Argument(..., help="volume store"),
-    output: Path = typer.Option(..., "-o", "--output", help="folder for the figures: TIFF, PNG, PLY, and the volume as "
-                                                            "OME-Zarr and ImageJ TIFF"),
-    threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
-    relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
-    no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
-    overwrite: bool = typer.Option(False, "--overwrite", metavar="", help="replace existing figures in the folder"),
-):
-    """Write depth (metres) and albedo maps as 32-bit TIFF and PNG, and the surface as PLY."""
-    from nlospipe.cli.display import console
-    from nlospipe.stages.render import render as run
-
-    _check_detection(threshold, relative)
-    files, maps = run(volume, output, threshold, overwrite, relative)
-    console.print(f"wrote {len(files)} files to {output}: {int(maps.detected.sum())} columns detected "
-                  f"(threshold {maps.threshold:.4g})")
-    if not maps.detected.any():
-        console.print("[yellow]warning[/]: no column is detected, so the depth map is empty; the volume may hold no "
-                      "signal, or try a lower --relative (or --threshold)")
-
-
-def _check_detection(threshold: float | None, relative: float | None) -> None:
-    from nlospipe.errors import SettingsError
-
-    if threshold is not None and not (math.isfinite(threshold) and threshold >= 0):
-        raise SettingsError(f"--threshold must be a number >= 0, got {threshold}")
-    if relative is not None and not (0 < relative <= 1):
-        raise SettingsError(f"--relative must be in (0, 1], got {relative}")
-
-
-@user_errors
-def evaluate(
-    volume: Path = typer.Argument(..., help="volume store"),
-    truth: Path = typer.Option(..., "--truth", help="simulated capture or transient store with ground truth"),
-    threshold: float = typer.Option(None, "--threshold", help=THRESHOLD_HELP),
-    relative: float = typer.Option(None, "--relative", help=RELATIVE_HELP),
-    as_json: bool = typer.Option(False, "--json", metavar="", help="print the metrics as one JSON object"),
-    against: Path = typer.Option(None, "--against", help="another volume store on the same columns (e.g. the joint "
-                                 "reconstruction): also report the median depth difference (m) where both detect"),
-    no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
-):
-    """Compare a volume with the ground truth: depth error (m), detection, edges, albedo."""
-    from rich.table import Table
-
-    from nlospipe.cli.display import console
-    from nlospipe.stages.evaluate import evaluate as run
-
-    _check_detection(threshold, relative)
-    metrics = run(volume, truth, threshold, against, relative)
-    # warnings go to stderr (the console's), also with --json, whose object alone goes to stdout
-    if metrics.get("truth_is_the_input") is False:
-        console.print(f"[yellow]warning[/]: {str(volume)!r} was not reconstructed from {str(truth)!r} (nor from a "
-                      f"store made from it); its scene may be another, and then so are these metrics")
-    if metrics.get("against_is_from_the_truth") is False:
-        console.print(f"[yellow]warning[/]: {str(against)!r} was not reconstructed from {str(truth)!r} (nor from a "
-                      f"store made from it); the agreement compares it with another scene's volume")
-    if metrics.get("detected_columns") == 0:
-        advice = ("lower --relative" if threshold is None and relative is not None else
-                  "lower --threshold, or read the volume relative to itself with --relative 0.2")
-        console.print(f"warning: no column reaches the detection threshold ({metrics['threshold']:.4g}): the depth "
-                      f"map is empty and the depth metrics are undefined; {advice}")
-    if as_json:
-        typer.echo(json.dumps({k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                               for k, v in metrics.items()}))
-        return
-    table = Table(title=f"{volume} against {truth}")
-    table.add_column("metric")
-    table.add_column("value", justify="right")
-    for key, value in metrics.items():
-        table.add_row(key, f"{value:.4g}" if isinstance(value, float) else str(value))
-    console.print(table)

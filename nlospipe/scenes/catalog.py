@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nlospipe import streams
 from nlospipe.errors import SettingsError
 from nlospipe.scenes.surfaces import HeightField, Rectangle
-from nlospipe.simulator import streams
 
 SCENES = ("letters", "albedo", "albedo_depth", "mirror", "tilted", "heightfield", "empty")
 

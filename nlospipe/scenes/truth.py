@@ -15,9 +15,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from nlospipe import streams
 from nlospipe.grid import VoxelGrid
 from nlospipe.scenes.surfaces import SurfaceSamples
-from nlospipe.simulator import streams
 
 OCCUPIED_COVERAGE = 0.5
 """A column is truly occupied when at least this fraction of it is covered."""

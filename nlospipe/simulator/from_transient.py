@@ -6,7 +6,7 @@ rig ``R``, each measurement ``m`` (frequency, phase) of that sample reads the me
 
     D_nm = s sum_j c_m(t_j) i_n(t_j)        [electrons per frame]
 
-with ``c_m`` the rig's *continuous* correlation (:func:`nlospipe.transport.correlation.correlation_for_rig`)
+with ``c_m`` the rig's *continuous* correlation (:func:`nlospipe.forward.correlation.correlation_for_rig`)
 sampled at the transient's own bin centres, not the binned ``C`` that ``reconstruct`` uses, and ``s``
 the scale that turns the store's units into signal electrons per frame (:func:`signal_scale`). The
 tap noise, ambient light and ADC of ``R`` are then drawn by :func:`nlospipe.simulator.rig_sim.add_noise`,
@@ -26,10 +26,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlospipe.errors import SettingsError
+from nlospipe.forward.correlation import correlation_for_rig
+from nlospipe.forward.radiometry import ambient_electrons, vignetting
 from nlospipe.rig.config import Rig, rig_from_dict
-from nlospipe.simulator.radiometry import ambient_electrons, vignetting
 from nlospipe.simulator.rig_sim import RenderedScene
-from nlospipe.transport.correlation import correlation_for_rig
 
 DEFAULT_SIGNAL_ELECTRONS = 800.0
 """Mean signal electrons per wall sample per frame given to a transient in arbitrary units: the paper
@@ -81,10 +81,10 @@ def signal_scale(transient: np.ndarray, calibrated_units: bool, signal_electrons
 def radiometric_ratio(source_rig: Rig, rig: Rig, source_metadata: dict) -> float:
     """Electrons under ``rig`` per electron of a calibrated transient recorded under ``source_rig``:
     the ratio of the rigs' signal constants (laser power, wall albedo, pixel, lens, quantum
-    efficiency, integration time; :func:`nlospipe.simulator.radiometry.signal_constant`), and, when
+    efficiency, integration time; :func:`nlospipe.forward.radiometry.signal_constant`), and, when
     the transient records the exposure it was taken at (``integration_time_ms``, a pre-factored
     device capture), its source rig's integration time over that exposure."""
-    from nlospipe.simulator.radiometry import signal_constant
+    from nlospipe.forward.radiometry import signal_constant
 
     ratio = signal_constant(rig) / signal_constant(source_rig)
     recorded = source_metadata.get("integration_time_ms")

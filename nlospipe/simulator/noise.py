@@ -20,30 +20,12 @@ mean plus three standard deviations reaches full scale is flagged saturated and 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
+
+from nlospipe.forward.taps import TapModel
 
 EXACT_FRAMES = 16
 """Up to this many frames, each frame is drawn individually."""
-
-
-@dataclass(frozen=True)
-class TapModel:
-    """Read-out constants: ``gain_e_per_dn``, ``read_noise_e``, ``full_scale_dn``."""
-
-    gain_e_per_dn: float
-    read_noise_e: float
-    full_scale_dn: int
-
-    @classmethod
-    def from_sensor(cls, sensor) -> "TapModel":
-        full_scale = 2**sensor.adc_bits - 1
-        return cls(sensor.full_well_e / full_scale, sensor.read_noise_e, full_scale)
-
-    def frame_variance_dn2(self, total_e: np.ndarray) -> np.ndarray:
-        """Variance of one frame's ``A - B`` in DN^2 (unclipped): ``(S + 2 sigma^2) / g^2 + 2/12``."""
-        return (np.asarray(total_e) + 2 * self.read_noise_e**2) / self.gain_e_per_dn**2 + 2.0 / 12.0
 
 
 def _digitise(electrons: np.ndarray, taps: TapModel) -> tuple[np.ndarray, np.ndarray]:

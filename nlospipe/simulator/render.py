@@ -5,7 +5,7 @@ For every (pixel ``n``, surface sample ``s``) pair the exact path time (paper Eq
     tau = (|l0 - l| + |l - x_s| + |x_s - w_n| + |w_n - c|) / c_light
 
 and the photo-electrons ``e = K rho_s dA_s G4 cos^4(alpha_n)`` (see
-:mod:`nlospipe.simulator.radiometry`) are deposited into a *fine* time grid
+:mod:`nlospipe.forward.radiometry`) are deposited into a *fine* time grid
 (``oversample`` sub-bins per rig bin) by linear interpolation between the two nearest
 sub-bin centres. From the fine transient
 
@@ -112,7 +112,7 @@ def render(geom: RenderGeometry, samples: SurfaceSamples, signal_constant: float
     Parameters
     ----------
     signal_constant
-        ``K`` of :mod:`nlospipe.simulator.radiometry`, electrons m^2 per frame.
+        ``K`` of :mod:`nlospipe.forward.radiometry`, electrons m^2 per frame.
     correlation_fine
         ``c_m(t_j)`` at the fine sub-bin centres, shape (M, fine_count), or None.
     progress

@@ -2,7 +2,7 @@
 
 See ``docs/simulator.md`` for the physics and its derivation. All functions are pure
 given a seed: frequency ``f`` of a capture draws its noise from
-``streams.stream(seed, CAPTURE_NOISE, f)`` (:mod:`nlospipe.simulator.streams`), so any subset of frequencies can be
+``streams.stream(seed, CAPTURE_NOISE, f)`` (:mod:`nlospipe.streams`), so any subset of frequencies can be
 re-simulated identically (a resumed capture equals an uninterrupted one).
 """
 
@@ -12,18 +12,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nlospipe import streams
 from nlospipe.errors import SettingsError
+from nlospipe.forward.correlation import correlation_for_rig
+from nlospipe.forward.radiometry import ambient_electrons, signal_constant, vignetting
+from nlospipe.forward.taps import TapModel
 from nlospipe.rig.calibration_patch import calibration_patch
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import laser_spot_normal, volume_grid, wall_map
 from nlospipe.scenes.catalog import build_scene
 from nlospipe.scenes.surfaces import SurfaceSamples
 from nlospipe.scenes.truth import ground_truth
-from nlospipe.simulator import streams
-from nlospipe.simulator.noise import TapModel, read_out
-from nlospipe.simulator.radiometry import ambient_electrons, signal_constant, vignetting
+from nlospipe.simulator.noise import read_out
 from nlospipe.simulator.render import FineBins, RenderGeometry, render
-from nlospipe.transport.correlation import correlation_for_rig
 
 OVERSAMPLE = 10
 """Fine sub-bins per rig time bin (0.033 ns, 1 cm of path, on the paper rig)."""

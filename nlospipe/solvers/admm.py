@@ -118,38 +118,6 @@ class ADMMResult:
     data_scale: float = 1.0
 
 
-class _Scaled(Linop):
-    """``A / a``."""
-
-    def __init__(self, op: Linop, factor: float):
-        super().__init__(op.oshape, op.ishape, op.dtype)
-        self.op, self.factor = op, np.float32(factor)
-
-    def _forward(self, x):
-        return self.op.forward(x) * self.factor
-
-    def _adjoint(self, y):
-        return self.op.adjoint(y) * self.factor
-
-
-class _NormalPlus(Linop):
-    """``A^T A + alpha I + beta K^T K`` (symmetric positive definite for alpha > 0 or K injective)."""
-
-    def __init__(self, op: Linop, alpha: float, k_op: Linop | None = None, beta: float = 0.0):
-        super().__init__(op.ishape, op.ishape, op.dtype)
-        self.op, self.alpha, self.k_op, self.beta = op, np.float32(alpha), k_op, np.float32(beta)
-
-    def _forward(self, x):
-        out = self.op.adjoint(self.op.forward(x))
-        if self.alpha:
-            out = out + self.alpha * x
-        if self.k_op is not None and self.beta:
-            out = out + self.beta * self.k_op.adjoint(self.k_op.forward(x))
-        return out
-
-    _adjoint = _forward
-
-
 class HeightFieldADMM:
     """One ADMM run for fixed IRL1 weights, exposing ``step`` / ``done`` (see module docstring).
 
@@ -193,10 +161,11 @@ class HeightFieldADMM:
             self.u = (self.u * (self.rho / rho)).astype(np.float32)
         self.rho = float(rho)
         self.mu = 0.5 / (self.rho * self.k_norm_squared)
+        # the v-step's system matrix: A^T A + I / mu (linearised), A^T A + rho K^T K (exact)
         if self.settings.variant == "linearized":
-            self.system = _NormalPlus(self.A, 1.0 / self.mu)
+            self.system = self.A.N + Identity(self.A.ishape) * (1.0 / self.mu)
         else:
-            self.system = _NormalPlus(self.A, 0.0, self.K, self.rho)
+            self.system = self.A.N + self.K.N * self.rho
 
     def _prox_g(self, z: np.ndarray) -> np.ndarray:
         grad, l1_part, hf_part = self.K.split(z)
@@ -275,7 +244,7 @@ def solve_irl1(data_op: Linop, data: np.ndarray, settings: ADMMSettings = ADMMSe
     a_norm = float(np.sqrt(operator_norm_squared(data_op, iterations=30, tol=1e-4, rng=rng_seed)))
     if a_norm == 0.0:
         return ADMMResult(np.zeros(data_op.ishape, np.float32), operator_norm=0.0)
-    op = _Scaled(data_op, 1.0 / a_norm)
+    op = data_op * (1.0 / a_norm)
     scale = float(np.abs(op.adjoint(data)).max())
     result = ADMMResult(np.zeros(data_op.ishape, np.float32), operator_norm=a_norm, data_scale=scale)
     if scale == 0.0:

@@ -9,10 +9,10 @@ One convention everywhere in nlospipe:
     \qquad \alpha > 0.
 
 For an indicator function ``f = ind_S`` the prox is the (Euclidean) projection
-onto ``S`` and does not depend on ``alpha``. The ``prox_*`` functions take
-``(alpha, v, ...)`` in this order; the primitive maps (:func:`soft_threshold`,
-:func:`project_nonnegative`, :func:`project_heightfield`) take the array first.
-IRL1 (Eq. 17) changes only the weight array handed to :func:`prox_l1`.
+onto ``S`` and does not depend on ``alpha``. The maps take the array first:
+:func:`soft_threshold` (the prox of a weighted L1 norm, threshold ``alpha w``),
+:func:`project_nonnegative` and :func:`project_heightfield`. IRL1 (Eq. 17) changes only
+the weights in the threshold handed to :func:`soft_threshold`.
 
 All functions return a new array in the dtype of ``v`` (float inputs).
 """
@@ -120,27 +120,3 @@ def project_heightfield(v, nonnegative: bool = False) -> np.ndarray:
     out = np.zeros_like(v)
     np.put_along_axis(out, depth[None, ...], s.astype(v.dtype)[None, ...], axis=0)
     return out
-
-
-def prox_l1(alpha: float, v, weights=1.0) -> np.ndarray:
-    r"""``prox(alpha, v)`` of ``f(x) = ||w * x||_1``: soft threshold at ``alpha w``."""
-    return soft_threshold(v, alpha * np.asarray(weights))
-
-
-def prox_nonnegative(alpha: float, v) -> np.ndarray:
-    r"""``prox(alpha, v)`` of ``ind_{x >= 0}``: :func:`project_nonnegative` (``alpha`` unused)."""
-    return project_nonnegative(v)
-
-
-def prox_heightfield(alpha: float, v, nonnegative: bool = False) -> np.ndarray:
-    r"""``prox(alpha, v)`` of ``omega ind_C`` (``omega > 0``): :func:`project_heightfield`.
-
-    ``alpha`` and ``omega`` do not matter: a positive multiple of an indicator
-    is the same indicator.
-    """
-    return project_heightfield(v, nonnegative=nonnegative)
-
-
-def prox_zero(alpha: float, v) -> np.ndarray:
-    r"""``prox(alpha, v)`` of ``f = 0``: a copy of ``v``."""
-    return np.array(_float_array(v), copy=True)

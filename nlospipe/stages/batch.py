@@ -27,7 +27,7 @@ captures run in parallel. Outputs go to ``<output_dir>/<name>/`` (``transient.za
 rerun skips a stage whose stamp matches and whose output is complete, so a changed setting or a
 re-created input reruns that stage and the ones after it. A failed stage stops only its own
 capture. The operator cache is one folder for all tasks, and a lock per operator
-(:func:`nlospipe.stages.operator_cache.building`) makes the tasks of one geometry build it once.
+(:func:`nlospipe.reconstruction.operator_cache.building`) makes the tasks of one geometry build it once.
 """
 
 from __future__ import annotations

@@ -68,8 +68,8 @@ CONFIGS = ("full", "prefactored", "fast", "fbp", "c2f", "precond")
 
 def preset(name: str, voxel_size_m: float | None, pixel_bin: int, rig):
     """(ReconstructSettings, ADMMSettings) of a named preset."""
+    from nlospipe.forward.wall_patches import auto_bin
     from nlospipe.solvers.admm import ADMMSettings
-    from nlospipe.stages import model
     from nlospipe.stages.reconstruct import ReconstructSettings
 
     if name == "full":
@@ -80,7 +80,7 @@ def preset(name: str, voxel_size_m: float | None, pixel_bin: int, rig):
         return ReconstructSettings(voxel_size_m, pixel_bin, coarse_factor=2), ADMMSettings()
     if name == "fast":
         size = voxel_size_m or rig.settings.volume.voxel_size_m
-        coarse = 2 * (pixel_bin or model.auto_bin(rig, size))
+        coarse = 2 * (pixel_bin or auto_bin(rig, size))
         return ReconstructSettings(voxel_size_m, coarse, coarse_factor=1), ADMMSettings(irl1_rounds=1, max_iter=20)
     raise SettingsError(f"unknown preset {name!r}; choose full, c2f, precond or fast")
 
@@ -131,7 +131,7 @@ def _run_config(args) -> dict:
     truth = truth_for(open_store(capture), problem.grid)
     # every configuration is read with the default detection of the rig's calibrated units, as a user
     # would (FBP's output has arbitrary units: it is read with the relative detection)
-    from nlospipe.stages.surface import default_detection
+    from nlospipe.reconstruction.surface import default_detection
 
     detection = default_detection(config != "fbp")
     metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"], *detection)
@@ -164,16 +164,6 @@ def _best_seconds(funcs: dict, repeats: int) -> dict:
     return best
 
 
-def stream_copy_gb_s(megabytes: int = COPY_MEGABYTES, repeats: int = 5, threaded: bool = False) -> float:
-    """STREAM-like copy bandwidth, GB/s (1e9 bytes): ``2 * nbytes`` (read + write) of two float64
-    arrays of ``megabytes`` MiB over the best of ``repeats`` copies.
-
-    ``threaded=False`` copies with ``numpy.copyto`` (one core); ``threaded=True`` with
-    :func:`nlospipe.transport.kernels.parallel_copy` on all numba threads, as the sparse kernel runs.
-    """
-    return _copy_gb_s(*_copy_arrays(megabytes), repeats=repeats, threaded=threaded)
-
-
 def _copy_arrays(megabytes: int) -> tuple[np.ndarray, np.ndarray]:
     a = np.ones(megabytes * (1 << 20) // 8)
     return a, np.empty_like(a)
@@ -181,7 +171,7 @@ def _copy_arrays(megabytes: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _copy_gb_s(a: np.ndarray, b: np.ndarray, repeats: int, threaded: bool) -> float:
     if threaded:
-        from nlospipe.transport.kernels import parallel_copy
+        from nlospipe.forward.kernels import parallel_copy
 
         best = _best_seconds({"copy": lambda: parallel_copy(a, b)}, repeats)["copy"]
     else:
@@ -193,7 +183,7 @@ def spmv_bandwidth(op, repeats: int = 5, baseline: bool = True) -> dict:
     """Achieved bandwidth of the sparse forward and adjoint: bytes that must move (values, indices,
     row pointers, input and output vectors once) over the best time of ``repeats`` applies.
 
-    ``op`` is a :class:`~nlospipe.transport.operator.SparseTransport` (numba kernel, all threads);
+    ``op`` is a :class:`~nlospipe.forward.operator.SparseTransport` (numba kernel, all threads);
     with ``baseline`` its matrices are also multiplied by scipy's single-threaded CSR product
     (``scipy_*`` keys; ``*_speedup`` = scipy time / our time), the two taking turns.
     """
@@ -270,20 +260,21 @@ def bandwidth_lines(bw: dict) -> list[str]:
 
 
 def _operator_for(rig_path: str, voxel, pixel_bin, time_bins=None):
+    from nlospipe.forward.assembly import transport_geometry
+    from nlospipe.forward.operator import SparseTransport, build_sparse
+    from nlospipe.forward.wall_patches import auto_bin, valid_pixels, wall_patches
     from nlospipe.rig.config import load_rig
     from nlospipe.rig.geometry import volume_grid
-    from nlospipe.stages import model
-    from nlospipe.transport.operator import SparseTransport, build_sparse
 
     rig = load_rig(ROOT / rig_path)
     grid = volume_grid(rig, voxel)
-    pixel_index, points, normals = model.valid_pixels(rig)
-    patches = model.wall_patches(rig, pixel_index, points, normals,
-                                 pixel_bin or model.auto_bin(rig, grid.voxel_size[0]))
+    pixel_index, points, normals = valid_pixels(rig)
+    patches = wall_patches(rig, pixel_index, points, normals,
+                                 pixel_bin or auto_bin(rig, grid.voxel_size[0]))
     time_ns = rig.settings.pmd.time_ns
     if time_bins is not None:
         time_ns = time_ns[:time_bins]
-    geom = model.transport_geometry(rig, patches, grid, time_ns)
+    geom = transport_geometry(rig, patches, grid, time_ns)
     t = time.perf_counter()
     matrix = build_sparse(geom)
     build_s = time.perf_counter() - t
@@ -293,12 +284,12 @@ def _operator_for(rig_path: str, voxel, pixel_bin, time_bins=None):
 def scaling_table(rig_path: str = "calib/rigs/paper.toml") -> list[dict]:
     """Build time, size and apply time of P for three sizes each of pixels (patch side 2x, 1.4x, 1x
     the automatic one), voxels (voxel edge 2x, 1.5x, 1x the rig's) and time bins (1/3, 2/3, all)."""
+    from nlospipe.forward.wall_patches import auto_bin
     from nlospipe.rig.config import load_rig
-    from nlospipe.stages import model
 
     rig = load_rig(ROOT / rig_path)
     voxel = rig.settings.volume.voxel_size_m
-    auto = model.auto_bin(rig, voxel)
+    auto = auto_bin(rig, voxel)
     bins = rig.settings.pmd.time_bins
     rows = []
     cases = ([("patches", {"voxel": voxel, "pixel_bin": max(1, round(f * auto))}) for f in (2.0, 1.4, 1.0)]

@@ -1,6 +1,6 @@
 """Store-level calibration: a ``calibration_capture`` (+ optional target images) -> a ``calibration`` store.
 
-Correlation (``nlospipe.transport.correlation_fit`` has the maths):
+Correlation (``nlospipe.forward.correlation_fit`` has the maths):
 
 1. the sweep's patch (``metadata.patch_rows/patch_cols``, else the 8 x 8 pixels at the image
    centre) and the rig's known distances give the time origin: ``t_direct`` = mean over the
@@ -13,7 +13,7 @@ Correlation (``nlospipe.transport.correlation_fit`` has the maths):
    spectrum.
 
 Geometry (optional, ``nlospipe.rig.camera_calibration``): per-pixel wall points from target
-images or measured points; see :func:`nlospipe.stages.geometry_calibration.calibrate_geometry`.
+images or measured points; see :func:`nlospipe.rig.geometry_calibration.calibrate_geometry`.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from nlospipe.errors import NlosError, SettingsError
+from nlospipe.forward import correlation_fit as cf
 from nlospipe.grid import C_LIGHT_M_PER_NS
 from nlospipe.progress import QUIET
 from nlospipe.rig.compare import check_same_rig
@@ -32,7 +33,6 @@ from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import wall_map
 from nlospipe.stores.schema import OPTIONAL_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store, open_store
-from nlospipe.transport import correlation_fit as cf
 
 DEFAULT_PATCH_PX = 8
 """Side of the default calibration patch at the image centre (the simulator's)."""
@@ -93,7 +93,7 @@ def _ambient_level(rig: Rig, store, settings: CalibrateSettings, gain: float, me
         return float(settings.ambient_dn), "--ambient-dn"
     if store.has("ambient_intensity"):
         return store.array("ambient_intensity").astype(np.float64), "laser-off reading (ambient_intensity)"
-    from nlospipe.simulator.radiometry import ambient_electrons, vignetting
+    from nlospipe.forward.radiometry import ambient_electrons, vignetting
 
     cam = rig.settings.camera
     (r0, r1), (c0, c1) = metadata.get("patch_rows", (0, cam.height_px)), metadata.get("patch_cols", (0, cam.width_px))
@@ -122,7 +122,7 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
     output = check_output_path(output, overwrite, [p for p in (input_path, geometry_path) if p is not None],
                                "calibration")
     if geometry_path is not None:  # its files are read after C is estimated: check them first
-        from nlospipe.stages.geometry_calibration import check_geometry_file
+        from nlospipe.rig.geometry_calibration import check_geometry_file
 
         check_geometry_file(geometry_path)
     t0 = time.perf_counter()
@@ -142,7 +142,7 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
     if not np.any(np.nan_to_num(measurements)):
         raise NlosError(f"the calibration capture {str(input_path)!r} is all zero: the sweep saw no modulated light "
                         f"(check the laser, its shutter and the patch in view)")
-    from nlospipe.simulator.noise import TapModel
+    from nlospipe.forward.taps import TapModel
 
     taps = TapModel.from_sensor(rig.settings.sensor)
     meta = source.metadata
@@ -184,7 +184,7 @@ def calibrate(input_path: str | Path, output: str | Path, rig: Rig, settings: Ca
 
     geometry = None
     if geometry_path is not None:
-        from nlospipe.stages.geometry_calibration import calibrate_geometry
+        from nlospipe.rig.geometry_calibration import calibrate_geometry
 
         geometry = calibrate_geometry(rig, geometry_path, progress)
 

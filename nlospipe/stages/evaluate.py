@@ -33,7 +33,7 @@ import numpy as np
 
 from nlospipe.errors import NlosError
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import DEFAULT_RELATIVE, surface_maps, volume_detection
+from nlospipe.reconstruction.surface import DEFAULT_RELATIVE, surface_maps, volume_detection
 from nlospipe.stores.store import open_store
 
 DEPTH_KEYS = ("depth_mean_m", "depth_median_m", "depth_p90_m", "depth_bias_m", "within_5cm", "within_15cm")
@@ -64,7 +64,8 @@ def edge_error_m(true_mask: np.ndarray, found_mask: np.ndarray, grid: VoxelGrid)
 def compare(volume: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray, truth_albedo: np.ndarray,
             truth_coverage: np.ndarray, threshold: float | None = None, relative: float = DEFAULT_RELATIVE) -> dict:
     """All metrics of the module docstring as a plain dict (NaN where undefined); detection with the
-    absolute ``threshold`` when given, else ``relative`` (:func:`nlospipe.stages.surface.detection_threshold`)."""
+    absolute ``threshold`` when given, else ``relative``
+    (:func:`nlospipe.reconstruction.surface.detection_threshold`)."""
     maps = surface_maps(volume, grid, threshold, relative)
     occupied = np.isfinite(truth_depth)
     empty = ~occupied

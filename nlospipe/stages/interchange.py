@@ -228,7 +228,7 @@ def grid_spacing_m(capture: TalCapture) -> float:
 
 def _footprint_focal_px(settings, target_m: float) -> float:
     """The focal length (px) whose nominal pixel footprint is ``target_m`` (at most), by bisection."""
-    from nlospipe.stages.model import pixel_footprint_m
+    from nlospipe.forward.wall_patches import pixel_footprint_m
 
     def footprint(focal: float) -> float:
         camera = dataclasses.replace(settings.camera, fov_deg=None, focal_px=focal)
@@ -315,7 +315,7 @@ def tal_rig(capture: TalCapture, *, volume: tuple[float, ...], voxel_size_m: flo
         row = iy if down @ ey >= 0 else sy - 1 - iy
     else:
         col, row = np.arange(capture.points), np.zeros(capture.points, np.int64)
-    from nlospipe.stages.model import pixel_footprint_m
+    from nlospipe.forward.wall_patches import pixel_footprint_m
 
     facts = {"wall_fit_max_residual_m": residual, "grid_spacing_m": spacing,
              "nominal_pixel_footprint_m": pixel_footprint_m(rig), "laser_normal_angle_deg": angle}

@@ -28,10 +28,8 @@ import numpy as np
 
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.progress import QUIET
-from nlospipe.rig.compare import check_same_rig
-from nlospipe.rig.config import rig_from_dict
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings
-from nlospipe.stages.model import capture_wall_map, signal_warning
+from nlospipe.stages.inputs import read_capture_inputs, signal_warning
 from nlospipe.stores.schema import OPTIONAL_ARRAYS, TRUTH_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store, open_store
 
@@ -86,66 +84,24 @@ class PrefactorInput:
 
 
 def load_inputs(capture, calibration, geometry: str = "auto") -> PrefactorInput:
-    """Check that the two stores belong together and gather the arrays (masking bad pixels)."""
-    check_same_rig(capture.rig, calibration.rig, f"the capture {str(capture.path)!r}",
-                   f"the calibration {str(calibration.path)!r}")
-    freqs, cal_freqs = capture.array("frequencies_mhz"), calibration.array("frequencies_mhz")
-    if freqs.shape != cal_freqs.shape or not np.allclose(freqs, cal_freqs):
-        raise NlosError(f"mismatched frequencies: the capture has {len(freqs)}, the calibration {len(cal_freqs)} "
-                        f"(or different values)")
-    phases, cal_phases = capture.array("phases_deg"), calibration.array("phases_deg")
-    if phases.shape != cal_phases.shape or not np.allclose(phases, cal_phases):
-        raise NlosError("mismatched phases between the capture and the calibration")
-    correlation = calibration.array("correlation").astype(np.float64)
-    if not np.any(np.nan_to_num(correlation)):
-        raise NlosError(f"the calibration {str(calibration.path)!r} has an all-zero C: it maps no time bin to the "
-                        f"measurements (a sweep that missed the rig's time window?); calibrate again")
-    time_ns = calibration.array("time_ns")
-    if correlation.shape != (len(freqs) * len(phases), len(time_ns)):
-        raise NlosError(f"the calibration's correlation has shape {correlation.shape}, expected "
-                        f"({len(freqs) * len(phases)}, {len(time_ns)})")
-    if not np.all(np.isfinite(correlation)):
-        raise NlosError(f"the calibration {str(calibration.path)!r} has non-finite values in its correlation matrix")
-    valid = capture.array("valid")
-    rows, cols = np.nonzero(valid)
-    pixel_index = np.stack([rows, cols], axis=1).astype(np.int32)
-    h = capture.array("measurements")[rows, cols].reshape(len(rows), -1).astype(np.float64)
-    saturated = capture.array("saturated")[rows, cols].reshape(len(rows), -1).any(axis=1)
+    """Pair the two stores (:func:`nlospipe.stages.inputs.read_capture_inputs`: its checks and its
+    choice of wall geometry) and gather the arrays, masking saturated and non-finite pixels."""
+    paired = read_capture_inputs(capture, calibration, geometry)
+    h = paired.measurements.copy()
     finite = np.isfinite(h).all(axis=1)
-    masked = saturated | ~finite
-    reasons = {"saturated": int(saturated.sum()), "not finite": int((~finite & ~saturated).sum())}
+    masked = paired.saturated | ~finite
+    reasons = {"saturated": int(paired.saturated.sum()), "not finite": int((~finite & ~paired.saturated).sum())}
     h[masked] = 0.0
     noise_std = None
-    frames = capture.metadata.get("frames")
-    if capture.has("variance") and isinstance(frames, (int, float)) and frames >= 1:
-        var = capture.array("variance")[rows, cols].reshape(len(rows), -1).astype(np.float64) / float(frames)
+    if paired.variance is not None and paired.frames is not None and paired.frames >= 1:
+        var = paired.variance / float(paired.frames)
         good = np.isfinite(var) & (var > 0)
         if good[~masked].any():
             fill = float(np.median(var[good & ~masked[:, None]]))
             noise_std = np.sqrt(np.where(good, var, fill))
-    rig = rig_from_dict(capture.rig)
-    source = "rig"
-    points = normals = None
-    if geometry in ("auto", "calibration") and calibration.has("wall_points"):
-        cal_points = calibration.array("wall_points")
-        cal_normals = calibration.array("wall_normals")
-        expected = (rig.settings.camera.height_px, rig.settings.camera.width_px, 3)
-        if cal_points.shape != expected or cal_normals.shape != expected:
-            raise NlosError(f"the calibration's wall_points have shape {cal_points.shape}, expected {expected}")
-        points, normals = cal_points[rows, cols], cal_normals[rows, cols]
-        if not (np.isfinite(points).all() and np.isfinite(normals).all()):
-            raise NlosError("the calibrated wall map has no wall point for some valid pixel of the capture")
-        source = "calibration"
-    elif geometry == "calibration":
-        raise NlosError(f"the calibration {str(calibration.path)!r} holds no wall geometry (calibrate with --geometry)")
-    if points is None:
-        wall = capture_wall_map(rig, capture)
-        source = "capture" if capture.has("wall_points") else "rig"
-        points, normals = wall.points[rows, cols], wall.normals[rows, cols]
-        if not (np.isfinite(points).all() and np.isfinite(normals).all()):
-            raise NlosError(f"the capture's wall map has no wall point for some valid pixel of {str(capture.path)!r}")
-    return PrefactorInput(correlation, time_ns, freqs, len(phases), pixel_index, h, noise_std, masked, reasons,
-                          points, normals, source)
+    return PrefactorInput(paired.correlation, paired.time_ns, paired.frequencies_mhz, paired.n_phases,
+                          paired.pixel_index.astype(np.int32), h, noise_std, masked, reasons, paired.wall_points,
+                          paired.wall_normals, paired.geometry_source)
 
 
 @dataclass
@@ -179,11 +135,14 @@ def run_method(data: PrefactorInput, settings: PrefactorSettings, progress=QUIET
             return result, None
         return result, linear_recovery(lambda m: tikhonov(c, m, rel).transient, c)
     if settings.method == "lin2014":
+        from nlospipe.forward.correlation_fit import fit_harmonics
         from nlospipe.solvers.istep.lin2014 import lin2014
+
+        harmonics = fit_harmonics(data.time_ns, c, data.frequencies_mhz, data.n_phases)
 
         def solve(measurements, noise_std):
             return lin2014(c, measurements, data.frequencies_mhz, data.n_phases, data.time_ns, settings.kaiser_beta,
-                           noise_std)
+                           noise_std, harmonics=harmonics)
 
         return solve(h, sd), linear_recovery(lambda m: solve(m, None).transient, c)
     return _heide2013_with_probes(data, h, sd, settings, progress)

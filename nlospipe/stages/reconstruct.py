@@ -3,7 +3,7 @@
 :func:`whitening`) with the paper's ADMM + IRL1 solver.
 
 Layers: :func:`load_problem` turns stores into arrays and a forward model,
-:func:`solve` runs the solver (pure arrays), :func:`reconstruct` writes the volume store.
+:func:`solve_problem` runs the solver (pure arrays), :func:`reconstruct` writes the volume store.
 """
 
 from __future__ import annotations
@@ -17,19 +17,29 @@ from pathlib import Path
 import numpy as np
 
 from nlospipe.errors import NlosError, SettingsError, StoreError
+from nlospipe.forward.assembly import EARLY_REFUSAL_FACTOR, column_norms, early_operator_gb, support, transport_geometry
+from nlospipe.forward.operator import TransportGeometry
+from nlospipe.forward.pmd import measurement_operator
+from nlospipe.forward.wall_patches import (
+    WallPatches,
+    auto_bin,
+    capture_wall_map,
+    pixel_gain,
+    wall_patches,
+)
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.progress import QUIET
-from nlospipe.rig.compare import check_same_rig
+from nlospipe.reconstruction import data_support, noise_weights, operator_cache, orientation, refine
+from nlospipe.reconstruction.operator_cache import build_operator
+from nlospipe.reconstruction.refine import Refinement
+from nlospipe.reconstruction.surface import DEFAULT_RELATIVE, detection_threshold
 from nlospipe.rig.config import Rig, rig_from_dict
 from nlospipe.rig.geometry import MAX_DEPTH_SUBSTEPS, auto_depth_substeps, laser_spot_normal, volume_grid
 from nlospipe.solvers.admm import ADMMSettings, solve_irl1
 from nlospipe.solvers.linop import Compose, Linop, Multiply
 from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
-from nlospipe.stages import data_support, model, noise_weights, operator_cache, orientation, refine
-from nlospipe.stages.refine import Refinement
-from nlospipe.stages.surface import DEFAULT_RELATIVE, detection_threshold
+from nlospipe.stages.inputs import read_capture_inputs, signal_warning
 from nlospipe.stores.store import Store, check_output_path, create_store, open_store
-from nlospipe.transport.operator import TransportGeometry
 
 TIME_MODELS = ("auto", "weighted", "response", "blur", "none")
 SOLVERS = ("auto", "admm", "nnls")
@@ -42,7 +52,7 @@ class ReconstructSettings:
     ``max_memory_gb`` for the sparse matrix; ``whiten`` the relative regularisation ``r`` of the
     whitened joint data term (0: plain ``||C P v - h||``), see :func:`whitening`; ``crop_time``
     drops the time bins no path reaches and ``prune`` the voxels whose strongest geometry weight
-    is below that fraction of the strongest in their depth layer (:func:`nlospipe.stages.model.support`);
+    is below that fraction of the strongest in their depth layer (:func:`nlospipe.forward.assembly.support`);
     ``time_model`` (transient input only) says how the time resolution of a pre-factored transient
     is modelled after P (:func:`transient_time_model`): ``auto``, ``weighted`` (``response`` in
     the metric of the transient's noise covariance), ``response`` (the i-step's measured time
@@ -50,7 +60,7 @@ class ReconstructSettings:
     FWHM ``time_blur_fwhm_ns``, :func:`time_blur_matrix`; None: the rig's laser pulse width) or
     ``none`` (``i ~ P v``); ``coarse_factor`` N > 1 first solves at N times the voxel edge and then
     models only the fine voxels near the coarse surface (:func:`coarse_to_fine`); 1: off; 0: auto
-    (2 for voxel edges up to 2.5 cm, else off: :func:`nlospipe.stages.refine.auto_coarse_factor`);
+    (2 for voxel edges up to 2.5 cm, else off: :func:`nlospipe.reconstruction.refine.auto_coarse_factor`);
     ``depth_substeps`` N splits each voxel's depth into N steps (columns unchanged); 0: auto, one
     step per time-resolution step of path (:func:`nlospipe.rig.geometry.auto_depth_substeps`; 1 on PMD rigs);
     ``solver``: ``admm`` (the paper's ADMM + IRL1 with its priors, :mod:`nlospipe.solvers.admm`),
@@ -58,13 +68,13 @@ class ReconstructSettings:
     depth is sampled finer than the voxel edge (time-resolved data such as imported renders), admm
     otherwise (:func:`choose_solver`; docs/reconstruct.md says which measurements chose it);
     ``data_support`` models only the voxels whose arrivals the transient holds signal for
-    (:mod:`nlospipe.stages.data_support`): ``on``, ``off`` or ``auto`` (on for transient input
+    (:mod:`nlospipe.reconstruction.data_support`): ``on``, ``off`` or ``auto`` (on for transient input
     with depth substeps above 1); ``noise_model`` weighs the transient's samples by their noise
-    (:mod:`nlospipe.stages.noise_weights`): ``poisson`` (variance proportional to the signal, as for
+    (:mod:`nlospipe.reconstruction.noise_weights`): ``poisson`` (variance proportional to the signal, as for
     photon or path counts), ``uniform``, or ``auto`` (poisson for time-resolved transients: time
     model ``none`` and depth substeps above 1; uniform otherwise); ``orientation`` re-solves once with
     every voxel a facet tilted like the surface the first solve found
-    (:mod:`nlospipe.stages.orientation`): ``on``, ``off`` or ``auto`` (on where NNLS fits a
+    (:mod:`nlospipe.reconstruction.orientation`): ``on``, ``off`` or ``auto`` (on where NNLS fits a
     time-resolved transient with the sparse linear-kernel operator)."""
 
     voxel_size_m: float | None = None
@@ -107,22 +117,6 @@ class ReconstructSettings:
                                 f"got {self.coarse_factor!r}")
         if self.time_model not in TIME_MODELS:
             raise SettingsError(f"time model must be one of {', '.join(TIME_MODELS)}, got {self.time_model!r}")
-
-
-class CorrelationLinop(Linop):
-    """``C`` applied to every patch's transient: (B, T) -> (B, M), ``h_b = C i_b``."""
-
-    def __init__(self, correlation: np.ndarray, patches: int):
-        m, t = correlation.shape
-        super().__init__((patches, m), (patches, t), np.float32)
-        self.c = np.ascontiguousarray(correlation, np.float32)
-        self.ct = np.ascontiguousarray(self.c.T)
-
-    def _forward(self, x):
-        return x @ self.ct
-
-    def _adjoint(self, y):
-        return y @ self.c
 
 
 def time_blur_matrix(time_ns: np.ndarray, fwhm_ns: float) -> np.ndarray:
@@ -270,7 +264,7 @@ class Problem:
     grid: VoxelGrid
     data_op: Linop
     data: np.ndarray
-    patches: model.WallPatches
+    patches: WallPatches
     inputs: list[Store]
     info: dict
     column_norms: np.ndarray
@@ -315,27 +309,18 @@ it only those samples are (at zero weight)."""
 def resolve_pixel_bin(settings: ReconstructSettings, source: Store, rig: Rig, edge_m: float, wall) -> int:
     """The wall binning: ``settings.pixel_bin`` when given; else 1 for an imported list of points
     (``h_format`` T_Si: consecutive points need not be neighbours on the wall); else the largest
-    patch at most one voxel wide (:func:`nlospipe.stages.model.auto_bin`)."""
+    patch at most one voxel wide (:func:`nlospipe.forward.wall_patches.auto_bin`)."""
     if settings.pixel_bin:
         return settings.pixel_bin
     if source.metadata.get("h_format") == "T_Si":
         return 1
-    return model.auto_bin(rig, edge_m, wall)
+    return auto_bin(rig, edge_m, wall)
 
 
 def rig_of(store: Store) -> Rig:
     if not store.rig:
         raise StoreError(f"store {str(store.path)!r} records no rig")
     return rig_from_dict(store.rig)
-
-
-def _check_same_rig(a: Store, b: Store) -> None:
-    """The capture and the calibration must come from the same rig: geometry, PMD and sensor
-    settings (the sensor's gain and integration time scale ``C``; a calibration of another sensor
-    setting gives the volume the wrong albedo, as a walkthrough measured: a 14-bit sensor read
-    through a 12-bit calibration scored an albedo scale of 2.04 against 5.39)."""
-    check_same_rig(a.rig, b.rig, repr(str(a.path)), repr(str(b.path)),
-                   "calibrate on the rig the capture was taken with")
 
 
 def load_problem(input_path: str | Path, calibration_path: str | Path | None, settings: ReconstructSettings,
@@ -349,9 +334,18 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     rig = rig_of(source)
     edge = settings.voxel_size_m or rig.settings.volume.voxel_size_m
     inputs = [source]
-    wall = model.capture_wall_map(rig, source) if source.kind == "capture" else None
-    pixel_bin = resolve_pixel_bin(settings, source, rig, edge, wall)
+    paired = None  # a capture with its calibration: checked and read in one place
+    if source.kind == "capture":
+        if calibration_path is None:
+            raise NlosError(f"{str(input_path)!r} is a capture store: pass --calibration CALIB.zarr "
+                            f"(from 'nlospipe calibrate' or 'nlospipe simulate correlation'), or pre-factor it first")
+        calibration = open_store(calibration_path, "calibration")
+        paired = read_capture_inputs(source, calibration)
+        inputs.append(calibration)
+    pixel_bin = resolve_pixel_bin(settings, source, rig, edge, None if paired is None else paired.wall)
     info = {"input_kind": source.kind, "pixel_bin": pixel_bin}
+    if paired is not None:
+        info["geometry"] = paired.geometry_source
     if source.kind == "transient":
         if calibration_path is not None:
             raise NlosError("a transient store is already pre-factored; do not pass --calibration with it")
@@ -378,30 +372,10 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
                               f"light is not, so the fit will be poor: check the input (a background taken off "
                               f"twice?)")
     else:
-        if calibration_path is None:
-            raise NlosError(f"{str(input_path)!r} is a capture store: pass --calibration CALIB.zarr "
-                            f"(from 'nlospipe calibrate' or 'nlospipe simulate correlation'), or pre-factor it first")
-        calibration = open_store(calibration_path, "calibration")
-        _check_same_rig(source, calibration)
-        inputs.append(calibration)
-        freqs, cal_freqs = source.array("frequencies_mhz"), calibration.array("frequencies_mhz")
-        if freqs.shape != cal_freqs.shape or not np.allclose(freqs, cal_freqs):
-            raise NlosError(f"mismatched frequencies: the capture has {len(freqs)}, the calibration {len(cal_freqs)} "
-                            f"(or different values)")
-        correlation = calibration.array("correlation").astype(np.float64)
-        if not np.any(np.nan_to_num(correlation)):
-            raise NlosError(f"the calibration {str(calibration.path)!r} has an all-zero C: it maps no time bin to the "
-                            f"measurements (a sweep that missed the rig's time window?); calibrate again")
-        time_ns = calibration.array("time_ns")
-        pixel_index, points, normals = model.valid_pixels(rig, wall)
-        valid = source.array("valid")
-        if not np.array_equal(valid[pixel_index[:, 0], pixel_index[:, 1]], np.ones(len(pixel_index), bool)):
-            keep = valid[pixel_index[:, 0], pixel_index[:, 1]]
-            pixel_index, points, normals = pixel_index[keep], points[keep], normals[keep]
-        measurements = source.array("measurements")[pixel_index[:, 0], pixel_index[:, 1]]
-        saturated = source.array("saturated")[pixel_index[:, 0], pixel_index[:, 1]]
-        values = measurements.reshape(len(pixel_index), -1).astype(np.float64)
-        bad = saturated.reshape(len(pixel_index), -1).any(axis=1)
+        correlation, time_ns = paired.correlation, paired.time_ns
+        pixel_index, points, normals = paired.pixel_index, paired.wall_points, paired.wall_normals
+        values = paired.measurements.copy()
+        bad = paired.saturated
         info["saturated_pixels"] = int(bad.sum())
         if bad.all():
             raise NlosError(f"every pixel of the capture {str(input_path)!r} is saturated in some measurement, so "
@@ -410,9 +384,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             progress.note(f"{'warning' if bad.mean() > 0.05 else 'note'}: {int(bad.sum())} of {len(bad)} pixels "
                           f"({100 * bad.mean():.3g} %) are saturated in some measurement and are left out")
         values[bad] = np.nan
-        variance = source.array("variance")[pixel_index[:, 0], pixel_index[:, 1]].reshape(values.shape)
-        warning = model.signal_warning(values, variance.astype(np.float64), source.metadata.get("frames"),
-                                       f"the capture {str(input_path)!r}")
+        warning = signal_warning(values, paired.variance, paired.frames, f"the capture {str(input_path)!r}")
         if warning:
             progress.note(warning)
     substeps = resolve_depth_substeps(settings, rig, edge, time_ns)
@@ -443,8 +415,8 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         progress.note(f"the input was exposed {exposure:.3g} of the rig's integration time "
                       f"({rig.settings.sensor.integration_time_ms:g} ms); its data are scaled to the rig's exposure, "
                       f"so the volume reads in albedo units")
-    values = values / (exposure * model.pixel_gain(rig, pixel_index)[:, None])
-    patches = model.wall_patches(rig, pixel_index, points, normals, pixel_bin)
+    values = values / (exposure * pixel_gain(rig, pixel_index)[:, None])
+    patches = wall_patches(rig, pixel_index, points, normals, pixel_bin)
     data, counts = patches.average(np.where(finite[:, None], values, 0.0), finite)
     # a patch's sample is left out when one of its pixels had no value there (its mean would be biased)
     excluded = None if scattered is None or not scattered.any() else patches.average(scattered, finite)[0] > 0
@@ -461,9 +433,9 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
                                               and substeps > 1)
     if settings.operator == "sparse" and not carve and active is None:
         # before the support pass, whose cost is patches x voxels: refuse a hopeless grid at once
-        bound = model.early_operator_gb(patches.count, grid.size, float(np.median(np.diff(time_ns))), settings.kernel,
+        bound = early_operator_gb(patches.count, grid.size, float(np.median(np.diff(time_ns))), settings.kernel,
                                         rig.settings.laser.pulse_fwhm_ns)
-        if bound > model.EARLY_REFUSAL_FACTOR * settings.max_memory_gb:
+        if bound > EARLY_REFUSAL_FACTOR * settings.max_memory_gb:
             raise NlosError(f"the sparse operator would need up to {bound:.1f} GB ({patches.count} patches x "
                             f"{grid.size} voxels), far above --max-memory {settings.max_memory_gb:g} GB; use a "
                             f"coarser grid (--voxel-size), larger wall patches (--pixel-bin) or --operator procedural")
@@ -474,7 +446,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             advance(done - last[0])
             last[0] = done
 
-        reach = model.support(rig, patches, cubic, time_ns, settings.crop_time, settings.prune, margin,
+        reach = support(rig, patches, cubic, time_ns, settings.crop_time, settings.prune, margin,
                               progress=report)
     window_ns = (float(time_ns[0]), float(time_ns[-1]))
     if not np.isfinite(reach.first_ns) or reach.last_ns < window_ns[0] or reach.first_ns > window_ns[1]:
@@ -549,7 +521,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
                           f"{str(input_path)!r} (its light arrives outside the box's time range, or no sample "
                           f"is above the signal level {level:.3g}), so the volume will be empty; check the box "
                           f"(--volume of the import) and the data")
-    geom = model.transport_geometry(rig, patches, grid, time_ns, settings.kernel, voxels)
+    geom = transport_geometry(rig, patches, grid, time_ns, settings.kernel, voxels)
     # a P restricted by the data (coarse-to-fine, data support) is the input's own: not cached
     cache = None
     if settings.operator == "sparse" and active is None and not carve:
@@ -562,7 +534,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     # the memory the solve holds: a data term that is P itself (with row weights) is read in one
     # pass (the gradient kernel's indices); C P or a time model after P, and ADMM, apply P^T too
     one_pass = time_model is not None and time_model.after_p is None
-    p_op, op_info = model.build_operator(geom, settings.operator, cache, settings.max_memory_gb, progress,
+    p_op, op_info = build_operator(geom, settings.operator, cache, settings.max_memory_gb, progress,
                                          transpose=not one_pass or choose_solver(settings.solver, substeps) == "admm",
                                          one_pass=one_pass)
     info["operator"] = op_info
@@ -576,7 +548,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
         if time_model.blur_fwhm_ns is not None:
             info["time_blur_fwhm_ns"] = time_model.blur_fwhm_ns
         if time_model.after_p is not None:
-            data_op = Compose([CorrelationLinop(time_model.after_p, patches.count), p_op])
+            data_op = measurement_operator(time_model.after_p, p_op)
         data = data[:, reach.bins] if time_model.on_data is None else data @ time_model.on_data.T
         info["time_model_rank"] = int(data.shape[1])
         if math.isfinite(outlier_above) and time_model.on_data is None:
@@ -609,7 +581,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
             correlation, w = whitening(correlation, settings.whiten)
             data = data @ w.T
             info["whitened_rank"] = int(correlation.shape[0])
-        data_op = Compose([CorrelationLinop(correlation, patches.count), p_op])
+        data_op = measurement_operator(correlation, p_op)
     data_weights = row_weights
     keep = weights[:, None] * np.ones(data_op.oshape, np.float32)
     if outlier_samples is not None:
@@ -623,7 +595,7 @@ def load_problem(input_path: str | Path, calibration_path: str | Path | None, se
     # of W P stand in for those of W B P)
     plain = correlation is None and info.get("time_model") == "none"
     return Problem(rig, grid, data_op, data.astype(np.float32), patches, inputs, info,
-                   model.column_norms(p_op, row_weights=row_weights), geom, row_weights, data_weights, plain)
+                   column_norms(p_op, row_weights=row_weights), geom, row_weights, data_weights, plain)
 
 
 @dataclass
@@ -640,11 +612,11 @@ class CoarseStage:
 def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, settings: ReconstructSettings,
                    solver: ADMMSettings = ADMMSettings(), progress=QUIET) -> CoarseStage | None:
     """The coarse stage of coarse-to-fine, or None when ``settings.coarse_factor`` is (or, at 0, resolves
-    to) 1 (:func:`nlospipe.stages.refine.auto_coarse_factor`).
+    to) 1 (:func:`nlospipe.reconstruction.refine.auto_coarse_factor`).
 
     Solves at ``f = coarse_factor`` times the voxel edge with the same wall patches (``pixel_bin``
     0: the fine grid's automatic bin), model and solver settings, then chooses the fine voxels near
-    the coarse surface (:func:`nlospipe.stages.refine.refinement`). The solver's L1 weights are
+    the coarse surface (:func:`nlospipe.reconstruction.refine.refinement`). The solver's L1 weights are
     relative to the largest column norm of the grid; the fine problem sees only part of its grid,
     so the whole fine grid's is estimated as the coarse grid's over ``f^2``: a column of P carries
     the voxel face area ``dx dy`` (``docs/reconstruct.md``), and with the same patches the rest of it
@@ -665,7 +637,7 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     if factor == 1:
         return None
     coarse_edge = factor * fine.voxel_size[0]
-    wall = model.capture_wall_map(rig, source) if source.kind == "capture" else None
+    wall = capture_wall_map(rig, source) if source.kind == "capture" else None
     pixel_bin = resolve_pixel_bin(settings, source, rig, fine.voxel_size[0], wall)
     problem = load_problem(input_path, calibration_path,
                            replace(settings, voxel_size_m=coarse_edge, pixel_bin=pixel_bin, coarse_factor=1,
@@ -723,7 +695,7 @@ def _solve(method: str, problem: Problem, solver: ADMMSettings, nnls: NNLSSettin
 FACET_BYTES_PER_NNZ = 12
 """Bytes per non-zero of the facet P held by the solve: 4 for the float32 value and 4 for the int32
 column of the matrix, and up to 4 for the column renumbered over the active voxels that the one-pass
-gradient reads (2 up to 65 536 active voxels; :mod:`nlospipe.transport.gradient_kernel`). NNLS
+gradient reads (2 up to 65 536 active voxels; :mod:`nlospipe.forward.gradient_kernel`). NNLS
 never forms the transpose. Sizes the memory check of the pass."""
 
 
@@ -741,7 +713,7 @@ def admm_only_flags(solver: ADMMSettings) -> list[str]:
 def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMSettings = ADMMSettings(),
                   nnls: NNLSSettings = NNLSSettings(), coarse: CoarseStage | None = None, progress=QUIET):
     """Solve with the solver :func:`choose_solver` picks, then, where ``settings.orientation`` resolves
-    on (:func:`nlospipe.stages.orientation.resolve_orientation`), once more on facets
+    on (:func:`nlospipe.reconstruction.orientation.resolve_orientation`), once more on facets
     (:func:`oriented_problem`). Returns ``(problem, result, method)``: the problem of the last solve
     (its ``info["orientation"]`` records the pass)."""
     method = choose_solver(settings.solver, problem.info["depth_substeps"])
@@ -762,7 +734,7 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
     if not orient:
         return problem, result, method
     first = {"iterations": len(result.history), "relative_residual": relative_residual(problem, result.volume)}
-    from nlospipe.transport.facets import FacetBudgetError
+    from nlospipe.forward.facets import FacetBudgetError
 
     budget = settings.max_memory_gb * 1e9 / FACET_BYTES_PER_NNZ
     try:
@@ -793,16 +765,16 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
 def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET,
                      max_nnz: int | None = None) -> tuple[Problem, orientation.OrientationRecord] | None:
     """``problem`` with ``P`` rebuilt as facets tilted like the surface in ``volume``
-    (:mod:`nlospipe.stages.orientation`), read with the default detection of the input's units;
-    None when no column is tilted by more than :data:`nlospipe.stages.orientation.TILTED_SLOPE`.
+    (:mod:`nlospipe.reconstruction.orientation`), read with the default detection of the input's units;
+    None when no column is tilted by more than :data:`nlospipe.reconstruction.orientation.TILTED_SLOPE`.
     The data and the weights stay; the active voxels are the first P's within the band around the
-    first solve's surface (:func:`nlospipe.stages.orientation.surface_band`); the column norms are
+    first solve's surface (:func:`nlospipe.reconstruction.orientation.surface_band`); the column norms are
     the new P's, weighted like the first P's (by the noise weights, as :func:`load_problem` does).
-    Raises :class:`nlospipe.transport.facets.FacetBudgetError` when the facet P would hold more
+    Raises :class:`nlospipe.forward.facets.FacetBudgetError` when the facet P would hold more
     than ``max_nnz`` non-zeros (counted exactly before it is allocated)."""
-    from nlospipe.stages.surface import default_detection, surface_maps
-    from nlospipe.transport.facets import FACET_SAMPLES, build_facet_sparse
-    from nlospipe.transport.operator import SparseTransport
+    from nlospipe.forward.facets import FACET_SAMPLES, build_facet_sparse
+    from nlospipe.forward.operator import SparseTransport
+    from nlospipe.reconstruction.surface import default_detection, surface_maps
 
     if not problem.weighted_transport or problem.geometry is None:
         raise SettingsError("the orientation pass needs a transient whose data term is the transport P itself")
@@ -827,7 +799,7 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET,
                                            int(first.active_mask().sum()), int(geom.active_mask().sum()))
     info = dict(problem.info)
     info["operator"] = {**info.get("operator", {}), "facet_nnz": int(p_op.matrix.nnz)}
-    return replace(problem, data_op=data_op, column_norms=model.column_norms(p_op, row_weights=problem.row_weights),
+    return replace(problem, data_op=data_op, column_norms=column_norms(p_op, row_weights=problem.row_weights),
                    info=info, geometry=geom), record
 
 

@@ -36,7 +36,7 @@ import numpy as np
 
 from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import SurfaceMaps, surface_maps, volume_detection
+from nlospipe.reconstruction.surface import SurfaceMaps, surface_maps, volume_detection
 from nlospipe.stores.file_set import write_file_set
 from nlospipe.stores.store import holds_store_record, open_store
 
@@ -89,7 +89,7 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
            overwrite: bool = False, relative: float | None = None) -> tuple[list[Path], SurfaceMaps]:
     """Write the figures of a volume store into ``output_dir`` (see the module docstring); detection
     with the absolute ``threshold`` or the ``relative`` one when given, else the volume's default
-    (:func:`nlospipe.stages.surface.volume_detection`). Returns the files and the maps."""
+    (:func:`nlospipe.reconstruction.surface.volume_detection`). Returns the files and the maps."""
     store = open_store(volume_path, "volume")
     grid = VoxelGrid.from_dict(store.metadata["grid"])
     out = Path(output_dir)

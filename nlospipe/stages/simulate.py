@@ -8,12 +8,13 @@ from pathlib import Path
 import numpy as np
 
 from nlospipe.errors import NlosError, SettingsError
+from nlospipe.forward.radiometry import ambient_electrons, signal_constant
+from nlospipe.forward.taps import TapModel
 from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig, rig_from_dict
 from nlospipe.rig.geometry import volume_grid
 from nlospipe.simulator import rig_sim
-from nlospipe.simulator.noise import EXACT_FRAMES, TapModel
-from nlospipe.simulator.radiometry import ambient_electrons, signal_constant
+from nlospipe.simulator.noise import EXACT_FRAMES
 from nlospipe.stores.schema import OPTIONAL_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store, open_store
 

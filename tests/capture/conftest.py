@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 from capture_helpers import write_rig
+
 from nlospipe.rig.config import load_rig
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from capture_helpers import InterruptAt, run
+
 from nlospipe.devices.errors import DeviceAbsentError, DeviceError, DeviceLimitError
 from nlospipe.devices.profiles import ModulationProfile
 from nlospipe.rig.geometry import wall_map
@@ -355,7 +356,7 @@ def test_dark_frames_are_recorded_and_subtracted(rigs, tmp_path):
     valid = dark.array("valid")
     d = dark.array("dark/measurements")
     assert np.allclose(dark.array("measurements") + d, plain.array("measurements"), atol=1e-3)
-    from nlospipe.simulator.radiometry import ambient_electrons, vignetting
+    from nlospipe.forward.radiometry import ambient_electrons, vignetting
 
     expected = (ambient_electrons(rig) * vignetting(rig) / rig.settings.sensor.conversion_gain_e_per_dn)[valid]
     level = dark.array("dark/intensity")[valid]

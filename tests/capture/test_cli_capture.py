@@ -7,11 +7,11 @@ import subprocess
 import sys
 
 import pytest
-from nlospipe.stores.store import open_store
-
 from cli_runner import REPO as ROOT
 from cli_runner import SMALL_RIG as SMALL
 from cli_runner import invoke
+
+from nlospipe.stores.store import open_store
 
 
 def test_contract_capture_then_resume_then_info(tmp_path):
@@ -104,6 +104,7 @@ def test_contract_usb_without_hardware_fails_clearly(tmp_path):
 def test_usb_path_runs_the_same_driver_against_the_emulated_backend(tmp_path, rigs, monkeypatch):
     """``--device usb`` code path (usb_devices) with pyusb's find pointed at the emulator and the port at its URL."""
     import usb.core
+
     from nlospipe.devices.emulators.bench import scene_bench
     from nlospipe.stages.capture import CaptureSettings, run_capture, usb_devices
 
@@ -146,7 +147,7 @@ def test_capture_does_not_import_the_solver_stack(tmp_path, rig_files):
             f"try:\n    app(['capture', '--device', 'sim', '--rig', {str(rig_files['tiny'])!r}, '--frames', '1', "
             f"'-o', {str(tmp_path / 'c.zarr')!r}])\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
             "bad = sorted(m for m in sys.modules if m.startswith(('nlospipe.solvers', 'nlospipe.stages.reconstruct', "
-            "'nlospipe.stages.model')))\nprint('HEAVY', bad)\n")
+            "'nlospipe.forward.assembly', 'nlospipe.reconstruction')))\nprint('HEAVY', bad)\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert done.returncode == 0, done.stderr
     assert "HEAVY []" in done.stdout

@@ -5,10 +5,11 @@ from __future__ import annotations
 import json
 
 import numpy as np
+from typer.testing import CliRunner
+
 from nlospipe.cli import app
 from nlospipe.solvers.linop import MatrixLinop
 from nlospipe.stages.bench import filtered_backprojection
-from typer.testing import CliRunner
 
 
 def test_bench_small_writes_table_json_and_plot(tmp_path):

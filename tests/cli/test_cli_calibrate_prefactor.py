@@ -6,9 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from nlospipe.cli import app
 from nlospipe.stores.store import open_store
-from typer.testing import CliRunner
 
 RIGS = Path(__file__).resolve().parents[2] / "calib" / "rigs"
 SMALL, PAPER = RIGS / "small.toml", RIGS / "paper.toml"

@@ -8,9 +8,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from nlospipe.stores.store import open_store, set_read_verification
-
 from cli_runner import SMALL_RIG, invoke
+
+from nlospipe.stores.store import open_store, set_read_verification
 
 RIG = SMALL_RIG
 

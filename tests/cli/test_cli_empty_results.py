@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 import pytest
-from nlospipe.stores.store import create_store, open_store
-
 from cli_runner import SMALL_RIG, invoke
+
+from nlospipe.stores.store import create_store, open_store
 
 RIG = SMALL_RIG
 
@@ -88,6 +88,7 @@ def test_evaluate_refuses_the_truth_of_another_rig(made, tmp_path):
     import shutil
 
     import zarr
+
     from nlospipe.stores.store import RECORD_KEY
 
     volume = tmp_path / "v.zarr"

@@ -3,9 +3,9 @@ simulate capture --from-transient -> simulate calibration --rig CAPTURE -> calib
 
 from __future__ import annotations
 
-from nlospipe.stores.store import open_store
-
 from cli_runner import SMALL_RIG, invoke
+
+from nlospipe.stores.store import open_store
 
 RIG = SMALL_RIG
 

@@ -6,14 +6,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
+
 from nlospipe.cli import app
 from nlospipe.formats.tal import TalCapture, read_tal, write_tal
+from nlospipe.forward.radiometry import vignetting
 from nlospipe.grid import C_LIGHT_M_PER_NS
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.rig.geometry import volume_grid, wall_map
-from nlospipe.simulator.radiometry import vignetting
 from nlospipe.stores.store import create_store, open_store
-from typer.testing import CliRunner
 
 REPO = Path(__file__).resolve().parents[2]
 RIG = REPO / "calib" / "rigs" / "small.toml"
@@ -94,7 +95,7 @@ def test_import_records_the_file_rig_and_the_pixel_layout(tmp_path):
     nominal = wall_map(rig).points
     assert np.all(np.diff(nominal[..., 0], axis=1) > 0) and np.all(np.diff(nominal[..., 1], axis=0) < 0)
     # the nominal footprint is the grid spacing: reconstruct's auto binning puts 2 x 2 points in a 10 cm patch
-    from nlospipe.stages.model import auto_bin, pixel_footprint_m
+    from nlospipe.forward.wall_patches import auto_bin, pixel_footprint_m
 
     assert pixel_footprint_m(rig) == pytest.approx(SPACING, rel=1e-6) and auto_bin(rig, 0.1) == 2
     # the mass of every point survives the shift onto the common axis
@@ -258,7 +259,7 @@ def test_import_of_a_validation_file_with_truth(tmp_path):
 
     stored = truth_for(store, volume_grid(rig_of(store)))
     np.testing.assert_array_equal(stored["depth_m"], depth)
-    from nlospipe.stages.model import auto_bin
+    from nlospipe.forward.wall_patches import auto_bin
 
     assert auto_bin(rig_of(store), 0.05) == 2    # 2 x 2 points of 2.5 cm per 5 cm patch, as before import existed
     assert invoke("export", "tal", out, "-o", exported).exit_code == 0

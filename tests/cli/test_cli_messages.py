@@ -2,9 +2,10 @@
 
 import pytest
 import typer
+from typer.testing import CliRunner
+
 from nlospipe.cli.common import user_errors
 from nlospipe.errors import NlosError
-from typer.testing import CliRunner
 
 
 def test_bracketed_words_survive_in_error_messages():
@@ -33,15 +34,16 @@ def test_a_pixel_bin_larger_than_half_the_image_is_refused():
     from pathlib import Path
 
     import pytest
+
     from nlospipe.errors import SettingsError
+    from nlospipe.forward.wall_patches import valid_pixels, wall_patches
     from nlospipe.rig.config import load_rig
-    from nlospipe.stages import model
 
     rig = load_rig(Path(__file__).resolve().parents[2] / "calib" / "rigs" / "paper.toml")
-    pixel_index, points, normals = model.valid_pixels(rig)
+    pixel_index, points, normals = valid_pixels(rig)
     with pytest.raises(SettingsError, match="--pixel-bin 1000"):
-        model.wall_patches(rig, pixel_index, points, normals, 1000)
-    assert model.wall_patches(rig, pixel_index, points, normals, 7).count > 1
+        wall_patches(rig, pixel_index, points, normals, 1000)
+    assert wall_patches(rig, pixel_index, points, normals, 7).count > 1
 
 
 @pytest.fixture(scope="module")
@@ -101,6 +103,7 @@ def test_flags_show_no_type_placeholder(command):
 
 def test_short_version_flag_and_shell_completion(monkeypatch):
     import typer.completion
+
     from nlospipe import __version__
     from nlospipe.cli import app
 

@@ -11,10 +11,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from nlospipe.cli import app
-from nlospipe.stores.store import open_store
-from nlospipe.transport.facets import FACET_SAMPLES
 from typer.testing import CliRunner
+
+from nlospipe.cli import app
+from nlospipe.forward.facets import FACET_SAMPLES
+from nlospipe.stores.store import open_store
 
 ROOT = Path(__file__).resolve().parents[2]
 SMALL = str(ROOT / "calib" / "rigs" / "small.toml")
@@ -166,9 +167,9 @@ def test_the_memory_limit_counts_what_the_chosen_solver_holds(stores):
     problem = load_problem(paths["transient"], None, settings)
     assert problem.info["operator"]["nnz"] > 0
     # and the solve indeed never forms P's transpose
+    from nlospipe.forward.operator import SparseTransport
     from nlospipe.solvers.linop import Compose
     from nlospipe.stages.reconstruct import solve_problem
-    from nlospipe.transport.operator import SparseTransport
 
     ops = problem.data_op._folded()[0] if isinstance(problem.data_op, Compose) else [problem.data_op]
     (transport,) = [op for op in ops if isinstance(op, SparseTransport)]
@@ -350,8 +351,8 @@ def _edited_transient(source_path, path, edit):
 def _depth_maps_agree(a, b, settings, overlap=1.0):
     """The two problems' volumes detect the same columns (at least ``overlap`` of their union in
     common) at the same depths (within 1 cm where both detect)."""
+    from nlospipe.reconstruction.surface import surface_maps
     from nlospipe.stages.reconstruct import solve_problem
-    from nlospipe.stages.surface import surface_maps
 
     maps = [surface_maps(solve_problem(p, settings)[1].volume, p.grid, 0.1) for p in (a, b)]
     assert maps[0].detected.any()

@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from cli_runner import SMALL_RIG, invoke
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from nlospipe.stores.store import RECORD_KEY
 
-from cli_runner import SMALL_RIG, invoke
+from nlospipe.stores.store import RECORD_KEY
 
 RIG = SMALL_RIG
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+
 from nlospipe.devices.camera import TofCamera
 from nlospipe.devices.modulation import ModulationUnit
 from nlospipe.devices.profiles import CameraProfile, ModulationProfile

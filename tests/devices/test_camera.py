@@ -7,6 +7,7 @@ import zlib
 
 import numpy as np
 import pytest
+
 from nlospipe.devices import camera as proto
 from nlospipe.devices.camera import Roi, difference_images, parse_frames
 from nlospipe.devices.errors import DeviceAbsentError, DeviceError, DeviceLimitError, FrameError

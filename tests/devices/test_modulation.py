@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import tomllib
+
 from nlospipe.devices.errors import DeviceAbsentError, DeviceLimitError, DeviceTimeoutError
 from nlospipe.devices.modulation import (
     check_duty_cycle,

@@ -7,6 +7,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 import pytest
+
 from nlospipe.errors import NlosError
 from nlospipe.formats.tal import TalCapture, read_tal, scene_name, write_tal
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid

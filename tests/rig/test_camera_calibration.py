@@ -11,15 +11,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.rig.camera_calibration import calibrate_camera, locate_spot
 from nlospipe.rig.camera_model import PinholeCamera, plane_wall_map
 from nlospipe.rig.geometry import wall_map
+from nlospipe.rig.geometry_calibration import calibrate_geometry, load_geometry
 from nlospipe.rig.targets import DotGrid, Placement, apply_homography, detect_dots, homography
 from nlospipe.simulator.targets import render_dot_grid, render_spot, view_placements
-from nlospipe.stages.geometry_calibration import calibrate_geometry, load_geometry
 from nlospipe.stages.target_images import TargetImageSettings, write_target_images
-from scipy.spatial.transform import Rotation
 
 WALL = ([0.0, 0.0, 0.0], [0.0, 0.0, 1.0])
 

@@ -7,6 +7,7 @@ import shutil
 from pathlib import Path
 
 import pytest
+
 from nlospipe.errors import NlosError
 from nlospipe.rig.compare import DATA_SECTIONS, check_same_rig, rig_differences
 from nlospipe.rig.config import load_rig

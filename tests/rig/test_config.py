@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from nlospipe.errors import SettingsError
 from nlospipe.rig.config import RigSettings, load_rig, rig_from_dict
 from nlospipe.strict import load_dataclass, to_plain

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from nlospipe.errors import SettingsError
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.rig.geometry import (
@@ -201,7 +202,7 @@ def test_up_parallel_to_the_view_direction_is_an_error(small_rig):
 
 
 def test_vignetting_is_cos4_or_ones_when_off(straight_rig):
-    from nlospipe.simulator.radiometry import vignetting
+    from nlospipe.forward.radiometry import vignetting
 
     on = vignetting(straight_rig)
     assert on[H // 2, W // 2] == pytest.approx(1.0) and on[0, 0] < 0.99

@@ -6,14 +6,15 @@ import math
 
 import numpy as np
 import pytest
+
+from nlospipe.forward.correlation import correlation_for_rig
+from nlospipe.forward.radiometry import ambient_electrons, vignetting
+from nlospipe.forward.taps import TapModel
 from nlospipe.grid import C_LIGHT_M_PER_NS
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.rig.geometry import path_length_m, valid_pixel_mask, wall_map
 from nlospipe.scenes.catalog import LETTER_DEPTH_GAP_M, build_scene
 from nlospipe.simulator import rig_sim
-from nlospipe.simulator.noise import TapModel
-from nlospipe.simulator.radiometry import ambient_electrons, vignetting
-from nlospipe.transport.correlation import correlation_for_rig
 
 
 @pytest.fixture(scope="module")

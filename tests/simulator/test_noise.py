@@ -25,9 +25,11 @@ import math
 
 import numpy as np
 import pytest
-from nlospipe.simulator.noise import EXACT_FRAMES, TapModel, read_out
 from scipy.special import gamma
 from scipy.stats import norm
+
+from nlospipe.forward.taps import TapModel
+from nlospipe.simulator.noise import EXACT_FRAMES, read_out
 
 N_ENTRIES = 20000
 S_E = 20000.0          # electrons per frame in both taps together

@@ -6,9 +6,10 @@ import math
 
 import numpy as np
 import pytest
+
+from nlospipe.forward.radiometry import ambient_electrons, signal_constant, vignetting
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.scenes.surfaces import SurfaceSamples
-from nlospipe.simulator.radiometry import ambient_electrons, signal_constant, vignetting
 from nlospipe.simulator.render import FineBins, RenderGeometry, render
 
 C_M_PER_NS = 299792458.0 * 1e-9

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+from nlospipe.forward.operator import SparseTransport, TimeBins, TransportGeometry
 from nlospipe.grid import VoxelGrid
 from nlospipe.solvers.admm import ADMMSettings, HeightFieldADMM, solve_irl1
 from nlospipe.solvers.gradient import GradientXY
 from nlospipe.solvers.linop import Identity, MatrixLinop, Vstack, dot_test
-from nlospipe.transport.operator import SparseTransport, TimeBins, TransportGeometry
 
 
 def _transport(nx=5, ny=5, nz=6, pixels=8):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from nlospipe.solvers.cg import CGInfo, cg, conjugate_gradient
 from nlospipe.solvers.linop import Identity, Linop, MatrixLinop, Multiply, Sum
 

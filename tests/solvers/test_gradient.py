@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from nlospipe.solvers.gradient import GradientXY
 from nlospipe.solvers.linop import dot_test
 

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.ndimage import gaussian_filter1d
+
+from nlospipe.forward.correlation import HarmonicCorrelation
+from nlospipe.forward.correlation_fit import fit_harmonics
 from nlospipe.simulator.rig_sim import true_correlation_matrix
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings, heide2013
 from nlospipe.solvers.istep.lin2014 import kaiser_window, lin2014
 from nlospipe.solvers.istep.tikhonov import tikhonov
-from nlospipe.transport.correlation import HarmonicCorrelation
-from scipy.ndimage import gaussian_filter1d
 
 ROWS, COLS = 6, 8
 
@@ -72,7 +74,8 @@ def test_lin2014_puts_a_spike_at_its_time_with_the_predicted_peak(paper_rig):
     c = model.binned(pmd.time_ns, pmd.time_step_ns)
     spike = np.zeros((1, len(pmd.time_ns)))
     spike[0, 90] = 1000.0
-    result = lin2014(c, spike @ c.T, pmd.frequencies_mhz, 2, pmd.time_ns, beta=6.0)
+    result = lin2014(c, spike @ c.T, pmd.frequencies_mhz, 2, pmd.time_ns, beta=6.0,
+                     harmonics=fit_harmonics(pmd.time_ns, c, pmd.frequencies_mhz, 2))
     out = result.transient[0]
     assert out.argmax() == 90
     assert out[90] == pytest.approx(1000.0 * result.info["peak_gain"], rel=0.05)
@@ -103,7 +106,8 @@ def test_heide2013_says_when_it_did_not_converge(paper_c, scene):
 def run_all(c, h, index, freqs, sd=None):
     return {
         "tikhonov": tikhonov(c, h, noise_std=sd),
-        "lin2014": lin2014(c, h, freqs, 2, np.arange(c.shape[1]) * 0.33 + 22.44, noise_std=sd),
+        "lin2014": lin2014(c, h, freqs, 2, np.arange(c.shape[1]) * 0.33 + 22.44, noise_std=sd,
+                           harmonics=fit_harmonics(np.arange(c.shape[1]) * 0.33 + 22.44, c, freqs, 2)),
         "heide2013": heide2013(c, h, index, Heide2013Settings(iterations=20), sd),
     }
 

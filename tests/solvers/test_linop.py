@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.sparse as sp
+
 from nlospipe.solvers.linop import (
     Adjoint,
     Compose,

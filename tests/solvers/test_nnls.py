@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import scipy.optimize
+
 from nlospipe.solvers.linop import MatrixLinop
 from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
 

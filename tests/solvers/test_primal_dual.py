@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.optimize import minimize_scalar, nnls
+
 from nlospipe.solvers.istep.heide2013 import PairDifference, RowsTimesMatrix, TimeDifference, neighbour_pairs
 from nlospipe.solvers.linop import MatrixLinop, Vstack, dot_test
 from nlospipe.solvers.primal_dual import ChambollePock, huber, prox_huber_conjugate, prox_squared_distance_conjugate
-from scipy.optimize import minimize_scalar, nnls
 
 
 def test_huber_is_quadratic_then_linear_and_continuous():

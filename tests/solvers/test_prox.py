@@ -11,13 +11,10 @@ import itertools
 
 import numpy as np
 import pytest
+
 from nlospipe.solvers.prox import (
     project_heightfield,
     project_nonnegative,
-    prox_heightfield,
-    prox_l1,
-    prox_nonnegative,
-    prox_zero,
     soft_threshold,
 )
 
@@ -65,13 +62,13 @@ def test_soft_threshold_rejects_bad_thresholds(bad):
 
 @pytest.mark.parametrize("alpha", [0.05, 0.7, 3.0])
 @pytest.mark.parametrize("weighted", [False, True])
-def test_prox_l1_optimality_against_random_points(alpha, weighted):
+def test_soft_threshold_is_the_prox_of_weighted_l1(alpha, weighted):
     rng = np.random.default_rng(int(alpha * 100) + weighted)
     v = 2 * rng.standard_normal(30)
     w = rng.random(30) * 2 if weighted else np.ones(30)
     w[:3] = 0.0 if weighted else 1.0  # zero weights: no shrinkage there
     f = lambda x: np.sum(w * np.abs(x))  # noqa: E731
-    p = prox_l1(alpha, v, w) if weighted else prox_l1(alpha, v)
+    p = soft_threshold(v, alpha * w) if weighted else soft_threshold(v, alpha)
     best = prox_objective(f, alpha, v, p)
     for z in random_competitors(rng, p):
         assert best <= prox_objective(f, alpha, v, z) + 1e-12
@@ -84,14 +81,14 @@ def test_prox_l1_optimality_against_random_points(alpha, weighted):
         np.testing.assert_array_equal(p[:3], v[:3])
 
 
-def test_prox_l1_weights_are_per_element_thresholds():
+def test_soft_threshold_per_element_thresholds():
     v = np.array([[1.0, -1.0], [2.0, 0.5]])
     w = np.array([[0.5, 2.0], [1.0, 0.0]])
-    np.testing.assert_allclose(prox_l1(0.5, v, w), [[0.75, 0.0], [1.5, 0.5]])
+    np.testing.assert_allclose(soft_threshold(v, 0.5 * w), [[0.75, 0.0], [1.5, 0.5]])
     # IRL1 weights 1 / (|v| + eps): large entries shrink less
     eps = 0.1
     u = np.array([0.05, 1.0, 5.0])
-    out = prox_l1(0.02, u, 1.0 / (np.abs(u) + eps))
+    out = soft_threshold(u, 0.02 / (np.abs(u) + eps))
     np.testing.assert_allclose(out, [0.0, 1.0 - 0.02 / 1.1, 5.0 - 0.02 / 5.1])
 
 
@@ -109,17 +106,7 @@ def test_project_nonnegative_closed_form_and_optimality():
         z = np.abs(p + rng.standard_normal(p.shape) * rng.choice([1.0, 0.01]))  # feasible points
         assert d <= np.sum((z - v) ** 2) + 1e-12
     np.testing.assert_array_equal(project_nonnegative(p), p)  # idempotent
-    for alpha in (0.01, 1.0, 100.0):
-        np.testing.assert_array_equal(prox_nonnegative(alpha, v), p)
     assert project_nonnegative(v.astype(np.float32)).dtype == np.float32
-
-
-def test_prox_zero_is_a_copy():
-    v = np.arange(4.0)
-    out = prox_zero(1.0, v)
-    np.testing.assert_array_equal(out, v)
-    out[0] = 9
-    assert v[0] == 0
 
 
 # --------------------------------------------------------------------------------------
@@ -209,10 +196,6 @@ def test_heightfield_known_columns_and_ties():
     expected_nn = expected.copy()
     expected_nn[:, 2] = 0.0  # negative sum clipped to zero
     np.testing.assert_array_equal(out_nn, expected_nn)
-    # prox does not depend on alpha
-    for alpha in (1e-3, 1.0, 1e3):
-        np.testing.assert_array_equal(prox_heightfield(alpha, cols), out)
-        np.testing.assert_array_equal(prox_heightfield(alpha, cols, nonnegative=True), out_nn)
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])

@@ -7,10 +7,10 @@ import shutil
 from pathlib import Path
 
 import pytest
+from cli_runner import SMALL_RIG, invoke
+
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.stages.batch import load_manifest
-
-from cli_runner import SMALL_RIG, invoke
 
 RIG = SMALL_RIG
 

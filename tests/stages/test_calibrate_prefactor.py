@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pytest
 import zarr
+
 from nlospipe.errors import NlosError, StoreError
 from nlospipe.simulator.rig_sim import true_correlation_matrix
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+
 from nlospipe.grid import VoxelGrid
 from nlospipe.stages.evaluate import agreement
 

@@ -6,15 +6,16 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+
 from nlospipe.errors import NlosError, SettingsError
+from nlospipe.forward.correlation import correlation_for_rig
+from nlospipe.forward.wall_patches import capture_wall_map, pixel_footprint_m, valid_pixels
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.simulator import from_transient
 from nlospipe.simulator.from_transient import TransientInput, merged_rig, rebin, render_from_transient, signal_scale
-from nlospipe.stages import model
 from nlospipe.stages.simulate import SceneSettings, write_capture, write_capture_from_transient, write_true_transient
 from nlospipe.stores.schema import OPTIONAL_ARRAYS
 from nlospipe.stores.store import create_store, open_store
-from nlospipe.transport.correlation import correlation_for_rig
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +109,7 @@ def test_the_capture_of_a_transient_has_its_rig_pixels_truth_and_wall_map(tmp_pa
     for name in ("depth_m", "albedo", "coverage", "occupancy", "transient"):
         np.testing.assert_allclose(b.array(f"truth/{name}"), a.array(f"truth/{name}"), rtol=1e-5, atol=1e-6)
     # the wall map is the transient's samples
-    wall = model.capture_wall_map(rig_from_dict(b.rig), b)
+    wall = capture_wall_map(rig_from_dict(b.rig), b)
     t = open_store(exact_transient, "transient")
     index = t.array("pixel_index")
     np.testing.assert_allclose(wall.points[index[:, 0], index[:, 1]], t.array("wall_points"))
@@ -130,7 +131,7 @@ def test_reconstruct_uses_the_capture_wall_map_not_the_pinhole(tmp_path, small_r
     calibration = write_true_calibration(rig_from_dict(open_store(capture).rig), tmp_path / "cal.zarr")
     settings = replace(ReconstructSettings(), pixel_bin=1)
     problem = load_problem(capture, calibration, settings)
-    nominal = model.valid_pixels(small_rig)[1]
+    nominal = valid_pixels(small_rig)[1]
     np.testing.assert_allclose(problem.patches.points, nominal + shift, atol=1e-9)
 
 
@@ -171,10 +172,10 @@ def test_the_pixel_footprint_falls_back_to_vertical_neighbours_and_refuses_none(
     full = wall_map(small_rig)
     points = full.points.copy()
     points[:, 1::2] = np.nan                     # every other column has no wall point
-    vertical = model.pixel_footprint_m(small_rig, WallMap(points, full.normals, full.valid))
+    vertical = pixel_footprint_m(small_rig, WallMap(points, full.normals, full.valid))
     kept = full.points[:, ::2]
     assert vertical == pytest.approx(np.median(np.linalg.norm(np.diff(kept, axis=0), axis=-1)), rel=1e-6)
     lonely = np.full_like(full.points, np.nan)
     lonely[0, 0] = full.points[0, 0]
     with pytest.raises(NlosError, match="--pixel-bin"):
-        model.pixel_footprint_m(small_rig, WallMap(lonely, full.normals, full.valid))
+        pixel_footprint_m(small_rig, WallMap(lonely, full.normals, full.valid))

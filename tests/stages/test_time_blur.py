@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import numpy as np
+
+from nlospipe.forward.pmd import CorrelationLinop
 from nlospipe.solvers.linop import dot_test
-from nlospipe.stages.reconstruct import CorrelationLinop, time_blur_matrix
+from nlospipe.stages.reconstruct import time_blur_matrix
 
 
 def test_blur_conserves_mass_and_has_the_asked_width():

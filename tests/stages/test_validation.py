@@ -9,12 +9,13 @@ set is benchmarked, not tested, to keep CI short.
 
 import numpy as np
 import pytest
+
+from nlospipe.reconstruction.surface import surface_maps, volume_detection
 from nlospipe.solvers.nnls import solve_nnls
 from nlospipe.stages.bench import filtered_backprojection
 from nlospipe.stages.evaluate import compare, truth_for
 from nlospipe.stages.interchange import import_tal
 from nlospipe.stages.reconstruct import ReconstructSettings, load_problem, reconstruct
-from nlospipe.stages.surface import surface_maps, volume_detection
 from nlospipe.stages.validation import DEFAULT_DIR, VOLUME, VOXEL_M
 from nlospipe.stores.store import create_store, open_store
 
@@ -122,7 +123,7 @@ def test_noise_weights_hold_back_phantoms_on_the_tilted_board(tilted):
     """The default noise model (poisson weights) against uniform weights on the same data (point
     voxels, one solve): the data term is the uniform one times the weights, and the phantom columns
     on the tilted board fall (measured 0.29 -> 0.135 at recall 0.60 -> 0.65, docs/reconstruct.md)."""
-    from nlospipe.stages.noise_weights import poisson_weights
+    from nlospipe.reconstruction.noise_weights import poisson_weights
 
     path = tilted
     truth = None

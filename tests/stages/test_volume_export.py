@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import tifffile
+
 from nlospipe.grid import VoxelGrid
 from nlospipe.stages.volume_export import write_imagej_tiff, write_ome_zarr
 

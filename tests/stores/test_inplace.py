@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+
 from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.stores.inplace import DONE, Planned, create_in_place, reopen_in_place
 from nlospipe.stores.store import create_store, open_store

@@ -10,10 +10,11 @@ import sys
 import uuid
 from pathlib import Path
 
-import nlospipe
 import numpy as np
 import pytest
 import zarr
+
+import nlospipe
 from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.stores.schema import KINDS, SCHEMA_VERSION, TRUTH_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store, open_store

@@ -74,8 +74,8 @@ class EmulatedCamera:
     def __init__(self, profile, rig, source, unit, *, seed: int = 0, faults: tuple[Fault, ...] = (),
                  serial: str = "NLSIM0001", frame_period_min_us: int = 11_111, max_burst_frames: int = 1024,
                  integration_range_us: tuple[int, int] = (1, 20_000)):
+        from nlospipe.forward.taps import TapModel
         from nlospipe.rig.geometry import valid_pixel_mask
-        from nlospipe.simulator.noise import TapModel
 
         cam = rig.settings.camera
         self.profile = profile

@@ -44,7 +44,7 @@ FREQUENCY_MATCH_MHZ = 1e-3
 
 def sensor_correlation(rig: Rig):
     """The rig's correlation model with the camera's two phases, 0 and 90 degrees."""
-    from nlospipe.transport.correlation import HarmonicCorrelation, correlation_for_rig
+    from nlospipe.forward.correlation import HarmonicCorrelation, correlation_for_rig
 
     pmd = rig.settings.pmd
     if pmd.correlation == "harmonic":
@@ -140,8 +140,8 @@ class CalibrationSource(_Source):
     """The directly lit calibration patch, attenuated for half-full-scale taps at ``reference_exposure_us``."""
 
     def __init__(self, rig: Rig, reference_exposure_us: float, ambient: bool = True):
+        from nlospipe.forward.radiometry import ambient_electrons, vignetting
         from nlospipe.rig.geometry import valid_pixel_mask
-        from nlospipe.simulator.radiometry import ambient_electrons, vignetting
 
         super().__init__(rig, reference_exposure_us)
         sensor = rig.settings.sensor

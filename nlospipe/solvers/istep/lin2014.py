@@ -3,7 +3,7 @@ r"""Lin et al. 2014: transients from multi-frequency ToF by a windowed inverse F
 Fundamental of ``C``
 --------------------
 Each row ``m = (f, phi)`` of ``C`` is fitted with the harmonic model of
-:mod:`nlospipe.transport.correlation_fit`; its fundamental is ``Re[alpha_m exp(i w (t - t_ref))]``,
+:mod:`nlospipe.forward.correlation_fit`; its fundamental is ``Re[alpha_m exp(i w (t - t_ref))]``,
 ``w = 2 pi f``. Keeping only it (Lin et al.'s model),
 
 .. math::
@@ -39,7 +39,6 @@ import numpy as np
 
 from nlospipe.errors import NlosError
 from nlospipe.solvers.istep import IStepResult, residual_stats
-from nlospipe.transport.correlation_fit import fit_harmonics
 
 
 def kaiser_window(frequencies_mhz: np.ndarray, beta: float) -> np.ndarray:
@@ -50,8 +49,12 @@ def kaiser_window(frequencies_mhz: np.ndarray, beta: float) -> np.ndarray:
 
 
 def lin2014(correlation: np.ndarray, measurements: np.ndarray, frequencies_mhz: np.ndarray, n_phases: int,
-            time_ns: np.ndarray, beta: float = 6.0, noise_std: np.ndarray | None = None) -> IStepResult:
-    """Transients (N, T) from measurements (N, M) by Lin et al.'s method (module docstring)."""
+            time_ns: np.ndarray, beta: float = 6.0, noise_std: np.ndarray | None = None, *, harmonics) -> IStepResult:
+    """Transients (N, T) from measurements (N, M) by Lin et al.'s method (module docstring).
+
+    ``harmonics`` is the harmonic fit of ``correlation``'s rows on ``time_ns``
+    (:func:`nlospipe.forward.correlation_fit.fit_harmonics`, a ``HarmonicFit``: ``alpha`` (M, H)
+    complex and ``t_ref_ns``); the caller fits it, since the fit is the measurement model's."""
     t0 = time.perf_counter()
     c = np.asarray(correlation, np.float64)
     h = np.asarray(measurements, np.float64)
@@ -62,7 +65,7 @@ def lin2014(correlation: np.ndarray, measurements: np.ndarray, frequencies_mhz: 
         raise NlosError(f"C has {c.shape[0]} rows, expected {n_freq} frequencies x {n_phases} phases")
     if n_phases < 2:
         raise NlosError("the Fourier method needs at least two phases per frequency")
-    fit = fit_harmonics(time_ns, c, freqs, n_phases)
+    fit = harmonics
     alpha = fit.alpha[:, 0].reshape(n_freq, n_phases)
     pinv = np.zeros((n_freq, 2, n_phases))
     conditioning = np.zeros(n_freq)

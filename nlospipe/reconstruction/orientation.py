@@ -1,6 +1,6 @@
 r"""Orientation pass: re-solve with every voxel a facet tilted like the surface the first solve found.
 
-The first solve (point voxels, :mod:`nlospipe.transport.operator`) places the surface in depth.
+The first solve (point voxels, :mod:`nlospipe.forward.operator`) places the surface in depth.
 Its depth map ``d(x, y)`` gives each detected column a slope. Over the detected columns within
 :data:`WINDOW` columns whose depth lies within :data:`MAX_JUMP_M` of the column's own (so that the
 slope is the surface's own and not the step to another object), the least-squares plane is
@@ -12,7 +12,7 @@ slope is the surface's own and not the step to another object), the least-square
 fitted where at least :data:`MIN_NEIGHBOURS` columns take part. ``(g_x, g_y)`` are clipped to
 :data:`MAX_SLOPE` (about 56 degrees). Columns without a slope (undetected, too few neighbours)
 get ``0``, a facet facing the wall. Every voxel of a column takes its column's slope, and ``P`` is
-rebuilt with facets (:func:`nlospipe.transport.facets.build_facet_sparse`) on the band around the
+rebuilt with facets (:func:`nlospipe.forward.facets.build_facet_sparse`) on the band around the
 first solve's surface only (:func:`surface_band`: the voxels from :data:`BAND_NEAR_M` in front of
 to :data:`BAND_FAR_M` behind the peak of every column reaching :data:`BAND_FRACTION` of the
 detection threshold; behind reaches further because the point-voxel solve places surfaces too
@@ -32,7 +32,7 @@ clip were chosen on the same renders (a 5 x 5 window with a 15 cm jump left tilt
 numbers are not an independent test of these constants. The band and the 200 iterations (session 7)
 took the sum of recall minus false positives over the four scenes from 3.14 to 3.32 (tilted
 0.94 / 0.046, boards 0.91 / 0.050; docs/reconstruct.md item 6), chosen on the same renders. One
-sample per facet with its footprint in time (:mod:`nlospipe.transport.facets`, item 7) then gave
+sample per facet with its footprint in time (:mod:`nlospipe.forward.facets`, item 7) then gave
 3.33, with fewer false positives on every scene (boards 0.91 / 0.046, tilted 0.89 / 0.024). The
 asymmetric band (session 8, item 8) then took tilted to 0.92 / 0.024 with a signed median of
 -2.3 cm (from -2.8 cm), the other scenes unchanged.
@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import SurfaceMaps
+from nlospipe.reconstruction.surface import SurfaceMaps
 
 WINDOW = 3
 """Neighbourhood half-width, columns (a 7 x 7 window)."""
@@ -106,7 +106,7 @@ def surface_slopes(maps: SurfaceMaps, grid: VoxelGrid, window: int = WINDOW, max
 def surface_band(maps: SurfaceMaps, grid: VoxelGrid, fraction: float = BAND_FRACTION, near_m: float = BAND_NEAR_M,
                  far_m: float = BAND_FAR_M) -> np.ndarray:
     """Boolean mask (grid shape) of the voxels the facet solve models: in every column whose confidence
-    (its largest value, :mod:`nlospipe.stages.surface`) reaches ``fraction`` times the threshold the
+    (its largest value, :mod:`nlospipe.reconstruction.surface`) reaches ``fraction`` times the threshold the
     first solve's ``maps`` were read with, the voxels whose centre depth ``z`` satisfies
     ``d - near_m <= z <= d + far_m`` for the column's peak depth ``d`` (metres from the wall)."""
     z = grid.axes[2]
@@ -140,7 +140,7 @@ def resolve_orientation(mode: str, solver: str, plain_transport: bool, time_reso
     """Whether the orientation pass runs. ``off``: no. ``on``: yes; it needs the sparse operator with
     the linear kernel, a data term that is ``P`` itself (``plain_transport``: transient input with
     time model ``none``) and no coarse-to-fine stage. ``auto``: where all of that holds, the input
-    is time-resolved (:func:`nlospipe.stages.noise_weights.time_resolved`, as for the noise weights)
+    is time-resolved (:func:`nlospipe.reconstruction.noise_weights.time_resolved`, as for the noise weights)
     and the solver is NNLS."""
     if mode not in ORIENTATION_MODES:
         raise ValueError(f"orientation must be one of {', '.join(ORIENTATION_MODES)}, got {mode!r}")

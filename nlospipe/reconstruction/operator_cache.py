@@ -23,7 +23,17 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from nlospipe.errors import NlosError
+import numpy as np
+
+from nlospipe.errors import NlosError, SettingsError, StoreError
+from nlospipe.forward.operator import (
+    ProceduralTransport,
+    SparseTransport,
+    TransportGeometry,
+    build_sparse,
+    estimate_sparse_bytes,
+)
+from nlospipe.progress import QUIET
 from nlospipe.stores.store import STALE_TEMPORARY_S
 
 CACHE_ENV = "NLOSPIPE_CACHE"
@@ -210,3 +220,97 @@ def _stale(lock: Path) -> bool:
         except PermissionError:
             return False
     return False
+
+
+def _load_cached(path: Path, geom: TransportGeometry):
+    from nlospipe.stores.store import open_store
+
+    store = open_store(path, "operator")
+    if store.metadata.get("geometry_hash") != geom.geometry_hash():
+        return None
+    import scipy.sparse as sp
+
+    matrix = sp.csr_matrix((store.array("data"), store.array("indices"), store.array("indptr")),
+                           shape=(geom.n_pixels * geom.n_bins, geom.grid.size))
+    return SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape)
+
+ONE_PASS_MEMORY_FACTOR = 0.5
+"""Memory of the one-pass gradient kernel (:mod:`nlospipe.forward.gradient_kernel`) over the CSR
+matrix's own 8 bytes a non-zero: its renumbered column indices, 2 or 4 bytes, counted at 4."""
+
+def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Path | None = None,
+                   max_memory_gb: float = 8.0, progress=QUIET, transpose: bool = True, one_pass: bool = False):
+    """``P`` as a linear operator: ``form`` is ``"sparse"`` (cached CSR) or ``"procedural"``.
+
+    The sparse form first estimates its memory; above ``max_memory_gb`` it refuses with
+    an error that suggests the procedural form or a coarser grid. What the solve will hold
+    besides the matrix: ``transpose``, ``P^T`` (ADMM, or a data term ``C P`` or ``B P``: once more
+    the matrix); ``one_pass``, the one-pass gradient kernel (a data term that is ``P`` itself with
+    row weights: :data:`ONE_PASS_MEMORY_FACTOR` of the matrix). NNLS on a transient with its
+    weights holds ``1.5`` times the matrix, ADMM there ``2.5``, a capture's solve ``2``. With
+    ``cache_dir`` the matrix is stored as ``P-<hash>.zarr`` there and reused while the geometry
+    hash matches.
+    Returns ``(operator, info)`` with ``info`` a dict for the volume store's record.
+    """
+    info = {"form": form, "geometry_hash": geom.geometry_hash(), "kernel": geom.kernel,
+            "patches": geom.n_pixels, "bins": geom.n_bins, "voxels": geom.grid.size,
+            "active_voxels": int(geom.active_mask().sum())}
+    if form == "procedural":
+        return ProceduralTransport(geom), info | {"reused": False}
+    if form != "sparse":
+        raise SettingsError(f"operator form must be 'sparse' or 'procedural', got {form!r}")
+    estimate = estimate_sparse_bytes(geom)
+    info["estimated_bytes"] = int(estimate)
+    factor = 1.0 + (1.0 if transpose else 0.0) + (ONE_PASS_MEMORY_FACTOR if one_pass else 0.0)
+    need_gb = factor * estimate / 1e9
+    held = [name for name, on in (("its transpose", transpose), ("the gradient kernel's indices", one_pass)) if on]
+    progress.note(f"operator P: {geom.n_pixels} patches x {geom.n_bins} bins x {info['active_voxels']} voxels, "
+                  f"estimated {estimate / 1e9:.2f} GB (x{factor:g} in the solve"
+                  f"{' with ' + ' and '.join(held) if held else ''})")
+    if need_gb > max_memory_gb:
+        raise NlosError(f"the sparse operator needs about {need_gb:.1f} GB, above --max-memory {max_memory_gb:g} GB; "
+                        f"use --operator procedural (matrix-free, slower) or a coarser grid (--voxel-size) "
+                        f"or larger wall patches (--pixel-bin)")
+    cache = None if cache_dir is None else Path(cache_dir) / f"P-{geom.geometry_hash()[:16]}.zarr"
+    if cache is None:
+        return _build(geom, None, info, progress)
+    with building(cache, progress):     # one builder per operator; the others wait and reuse it
+        return _build(geom, cache, info, progress)
+
+def _build(geom: TransportGeometry, cache: Path | None, info: dict, progress):
+    """Load ``P`` from ``cache`` if it holds this geometry's, else build it (and cache it)."""
+    if cache is not None and cache.exists():
+        try:
+            op = _load_cached(cache, geom)
+        except StoreError:
+            op = None
+        if op is not None:
+            progress.note(f"reusing cached operator {cache}")
+            return op, info | {"reused": True, "cache": str(cache), "nnz": int(op.matrix.nnz)}
+    with progress.task("building P", total=geom.n_pixels) as advance:
+        last = [0]
+
+        def report(done, total):
+            advance(done - last[0])
+            last[0] = done
+
+        matrix = build_sparse(geom, progress=report)
+    # P^T (for ADMM's adjoint) is built on first use: NNLS takes one pass over P and never needs it
+    op = SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape,
+                         transpose_geom=geom if geom.kernel == "linear" else None)
+    if cache is not None:
+        from nlospipe.stores.store import create_store
+
+        try:
+            with create_store(cache, "operator", rig=None, settings={"kernel": geom.kernel},
+                              metadata={"geometry_hash": geom.geometry_hash(), "shape": list(matrix.shape),
+                                        "grid": geom.grid.to_dict(), "oshape": list(geom.oshape)},
+                              overwrite=True) as out:
+                out.put("data", matrix.data)
+                out.put("indices", matrix.indices)
+                out.put("indptr", matrix.indptr.astype(np.int64))
+        except (OSError, StoreError) as exc:  # disk full, a read-only folder: the operator is in memory
+            progress.note(f"note: could not cache the operator in {str(cache.parent)!r} "
+                          f"({getattr(exc, 'strerror', None) or exc}); continuing without the cache")
+            cache = None
+    return op, info | {"reused": False, "cache": str(cache) if cache else None, "nnz": int(matrix.nnz)}

@@ -1,6 +1,6 @@
 r"""``P`` for oriented facets: each voxel is a small tilted Lambertian surface, not a point.
 
-The paper's model (:mod:`nlospipe.transport.operator`) treats voxel ``x`` as a point at its centre
+The paper's model (:mod:`nlospipe.forward.operator`) treats voxel ``x`` as a point at its centre
 whose generalised albedo absorbs the hidden surface's own cosines. That is right for a surface
 that faces the wall. For a tilted one it is wrong twice: the surface's light leaves towards the
 wall unevenly (its cosines), and it spans a range of depths across the voxel's face (a staircase of
@@ -41,7 +41,7 @@ validation's tilted board at its true depth and slope, the truth's relative resi
 was 0.285 for 2 x 2 point samples, 0.205 for 3 x 3 and 0.114 for 5 x 5, and 0.090 with the
 footprint at S = 1, 2 or 3 (docs/reconstruct.md item 7).
 
-:func:`build_facet_sparse` writes the CSR matrix of :func:`nlospipe.transport.operator.build_sparse`'s
+:func:`build_facet_sparse` writes the CSR matrix of :func:`nlospipe.forward.operator.build_sparse`'s
 layout (row ``p T + k``, column = voxel index, columns increasing within a row) in two compiled
 passes in parallel over wall patches: count the entries per row, then fill them in place.
 """
@@ -52,8 +52,8 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit, prange
 
-from nlospipe.transport.kernels import _INT32_MAX, _LAUNCH_LOCK
-from nlospipe.transport.operator import TransportGeometry
+from nlospipe.forward.kernels import _INT32_MAX, _LAUNCH_LOCK
+from nlospipe.forward.operator import TransportGeometry
 
 FACET_SAMPLES = 1
 """Samples per axis of a facet (``S``). With the footprint in time (module docstring) the truth of

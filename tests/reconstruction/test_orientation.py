@@ -1,10 +1,11 @@
-"""Slopes of a depth map and when the orientation pass runs (stages/orientation.py)."""
+"""Slopes of a depth map and when the orientation pass runs (reconstruction/orientation.py)."""
 
 import numpy as np
 import pytest
+
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.orientation import resolve_orientation, surface_band, surface_slopes, voxel_slopes
-from nlospipe.stages.surface import SurfaceMaps, surface_maps
+from nlospipe.reconstruction.orientation import resolve_orientation, surface_band, surface_slopes, voxel_slopes
+from nlospipe.reconstruction.surface import SurfaceMaps, surface_maps
 
 GRID = VoxelGrid((-0.5, -0.5, 1.5), (0.05, 0.05, 0.01), (200, 20, 20))
 

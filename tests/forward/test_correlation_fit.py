@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from nlospipe.errors import NlosError
+from nlospipe.forward import correlation_fit as cf
 from nlospipe.simulator import rig_sim
 from nlospipe.simulator.noise import TapModel
 from nlospipe.stages.calibrate import patch_pixels
-from nlospipe.transport import correlation_fit as cf
 
 
 def test_bin_means_of_a_cosine_match_the_analytic_bin_average():

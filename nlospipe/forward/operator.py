@@ -54,15 +54,15 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.special import erf
 
+from nlospipe.forward.kernels import _LAUNCH_LOCK, CsrKernel, transpose_in_row_order
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.solvers.linop import Linop, MatrixLinop
-from nlospipe.transport.kernels import _LAUNCH_LOCK, CsrKernel, transpose_in_row_order
 
 KERNELS = ("linear", "gaussian")
 GAUSSIAN_TRUNCATION_SIGMAS = 3.0
 _FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 _INT32_MAX = np.iinfo(np.int32).max
-_HASH_VERSION = b"nlospipe.transport.geometry/v1"
+_HASH_VERSION = b"nlospipe.forward.geometry/v1"
 _DEFAULT_PAIRS_PER_CHUNK = 1 << 21
 
 
@@ -474,7 +474,7 @@ def build_sparse(geom: TransportGeometry, chunk_pixels: int | None = None,
 
 
 def _linear_args(pre: _Precomputed) -> tuple:
-    """The compiled linear-kernel loops' arguments (:mod:`nlospipe.transport.kernels`)."""
+    """The compiled linear-kernel loops' arguments (:mod:`nlospipe.forward.kernels`)."""
     geom = pre.geom
     return (pre.x, pre.x_sq, pre.r_l, pre.amp_l, np.ascontiguousarray(pre.w, np.float64), pre.w_sq,
             np.ascontiguousarray(pre.nw, np.float64), pre.w_dot_nw, np.asarray(pre.path_const, np.float64),
@@ -487,7 +487,7 @@ def build_linear_transpose(geom: TransportGeometry) -> sp.csr_matrix:
     so the transpose pass over P is not needed: on the validation tilted scene (26.7 M non-zeros)
     0.16 s against 0.38 s. A row's entries are in pixel order, not sorted by column (the product
     does not need it; measured 13.1 against 12.6 ms per adjoint)."""
-    from nlospipe.transport.kernels import linear_csr_t_fill, linear_tap_counts
+    from nlospipe.forward.kernels import linear_csr_t_fill, linear_tap_counts
 
     if geom.kernel != "linear":
         raise ValueError(f"build_linear_transpose: the {geom.kernel!r} kernel has no compiled transpose")
@@ -515,10 +515,10 @@ def build_linear_transpose(geom: TransportGeometry) -> sp.csr_matrix:
 
 
 def _build_linear_csr(pre: _Precomputed, n_rows: int, n_cols: int, progress) -> sp.csr_matrix:
-    """The linear-kernel ``P`` built by compiled loops (:func:`nlospipe.transport.kernels.linear_csr_fill`):
+    """The linear-kernel ``P`` built by compiled loops (:func:`nlospipe.forward.kernels.linear_csr_fill`):
     the same entries as the chunked numpy path (``chunk_pixels`` given), counted, then written in
     place, in parallel over pixels, with no temporary per-chunk arrays."""
-    from nlospipe.transport.kernels import linear_csr_fill, linear_tap_counts
+    from nlospipe.forward.kernels import linear_csr_fill, linear_tap_counts
 
     geom = pre.geom
     args = _linear_args(pre)
@@ -564,12 +564,12 @@ class SparseTransport(MatrixLinop):
         is then built from it on first use (:func:`build_linear_transpose`, the same taps). Implied
         for a geometry with the linear kernel when ``chunk_pixels`` is None.
 
-    Forward and adjoint run :class:`~nlospipe.transport.kernels.CsrKernel` (numba, all
+    Forward and adjoint run :class:`~nlospipe.forward.kernels.CsrKernel` (numba, all
     threads, float32 accumulation) on ``matrix`` and on the CSR matrix of its transpose, the
     latter with its columns in bin-major order (:func:`bin_major_transpose`). The transpose is
     formed on the first adjoint (or read of :attr:`matrix_t`), not before: a gradient solver
     calls :meth:`residual_gradient` instead, one pass over ``matrix`` alone
-    (:mod:`nlospipe.transport.gradient_kernel`), and never needs it.
+    (:mod:`nlospipe.forward.gradient_kernel`), and never needs it.
     """
 
     def __init__(self, geom_or_matrix, oshape=None, ishape=None, chunk_pixels: int | None = None,
@@ -633,7 +633,7 @@ class SparseTransport(MatrixLinop):
     def weighted_residual_gradient(self, x, b, weights):
         """``(P^T W (W P x - b), ||W P x - b||^2)`` with ``W = diag(weights)`` (``weights``
         broadcast to ``oshape``; None: the identity), one pass over ``P``
-        (:class:`~nlospipe.transport.gradient_kernel.ResidualGradientKernel`)."""
+        (:class:`~nlospipe.forward.gradient_kernel.ResidualGradientKernel`)."""
         x = np.asarray(x)
         if x.shape != self.ishape:
             raise ValueError(f"SparseTransport: input shape {x.shape} != ishape {self.ishape}")
@@ -644,9 +644,9 @@ class SparseTransport(MatrixLinop):
 
     @property
     def gradient_kernel(self):
-        """The one-pass :class:`~nlospipe.transport.gradient_kernel.ResidualGradientKernel` of
+        """The one-pass :class:`~nlospipe.forward.gradient_kernel.ResidualGradientKernel` of
         ``P``, made on first use."""
-        from nlospipe.transport.gradient_kernel import ResidualGradientKernel
+        from nlospipe.forward.gradient_kernel import ResidualGradientKernel
 
         with self._lazy_lock:
             if self._gradient is None:
@@ -670,7 +670,7 @@ class SparseTransport(MatrixLinop):
 class ActiveTransport(Linop):
     """A :class:`SparseTransport` ``P`` on its active voxels only (``S``, those with a non-zero):
     ishape ``(|S|,)``, oshape ``(N, T)``. Its one-pass gradient reads and writes ``|S|`` floats
-    (:meth:`~nlospipe.transport.gradient_kernel.ResidualGradientKernel.on_active`), where ``P``'s
+    (:meth:`~nlospipe.forward.gradient_kernel.ResidualGradientKernel.on_active`), where ``P``'s
     own scatters them into the whole volume; forward and adjoint go through ``P``."""
 
     def __init__(self, transport: SparseTransport):
@@ -709,7 +709,7 @@ def bin_major_transpose(matrix: sp.csr_matrix, n_pixels: int, n_bins: int) -> sp
     where in P's patch-major order they are ``T`` floats apart, each on a new cache line. The
     adjoint then reads the transient transposed, ``P^T y = P_bm^T vec(y^T)``. Measured on the
     paper operator (31.1 M non-zeros, 2 threads): 9.7 ms against 10.8 ms per adjoint. Built in
-    one counting pass (:func:`~nlospipe.transport.kernels.transpose_in_row_order`).
+    one counting pass (:func:`~nlospipe.forward.kernels.transpose_in_row_order`).
     """
     order = np.arange(n_pixels * n_bins, dtype=np.int64).reshape(n_pixels, n_bins).T.ravel()
     return transpose_in_row_order(matrix, order)

@@ -8,15 +8,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from nlospipe.cli import app
-from nlospipe.grid import VoxelGrid
-from nlospipe.solvers.admm import ADMMSettings, solve_irl1
-from nlospipe.solvers.linop import MatrixLinop
-from nlospipe.stages import refine
-from nlospipe.stores.store import open_store
 from typer.testing import CliRunner
 
-SMALL = str(Path(__file__).resolve().parents[1] / "calib" / "rigs" / "small.toml")
+from nlospipe.cli import app
+from nlospipe.grid import VoxelGrid
+from nlospipe.reconstruction import refine
+from nlospipe.solvers.admm import ADMMSettings, solve_irl1
+from nlospipe.solvers.linop import MatrixLinop
+from nlospipe.stores.store import open_store
+
+SMALL = str(Path(__file__).resolve().parents[2] / "calib" / "rigs" / "small.toml")
 # the same 0.6 x 0.6 x 1.0 m box at 10 cm and at 5 cm
 COARSE = VoxelGrid((0.05, 0.05, 1.05), (0.1, 0.1, 0.1), (10, 6, 6))
 FINE = VoxelGrid((0.025, 0.025, 1.025), (0.05, 0.05, 0.05), (20, 12, 12))

@@ -1,8 +1,9 @@
-"""The compiled support passes (transport/support_kernels.py) against plain numpy over every pair."""
+"""The compiled support passes (forward/support_kernels.py) against plain numpy over every pair."""
 
 import numpy as np
+
+from nlospipe.forward.support_kernels import data_votes, geometry_reach
 from nlospipe.grid import C_LIGHT_M_PER_NS
-from nlospipe.transport.support_kernels import data_votes, geometry_reach
 
 
 def _scene(seed=0):

@@ -8,11 +8,11 @@ import time
 from pathlib import Path
 
 import pytest
-from nlospipe.errors import NlosError
-from nlospipe.stages import operator_cache
-from nlospipe.stages.operator_cache import CACHE_ENV, resolve_cache_dir
-
 from cli_runner import SMALL_RIG, invoke
+
+from nlospipe.errors import NlosError
+from nlospipe.reconstruction import operator_cache
+from nlospipe.reconstruction.operator_cache import CACHE_ENV, resolve_cache_dir
 
 RIG = SMALL_RIG
 
@@ -105,7 +105,7 @@ def test_reconstruct_uses_cache_dir_and_cache_list_and_clean_see_it(no_env, tmp_
 def test_cache_list_looks_in_the_operators_folder_here(tmp_path, monkeypatch):
     """reconstruct caches P in operators/ beside its input; cache list, run where the input is,
     found nothing there (a walkthrough found it), and its message now names where it looked."""
-    from nlospipe.stages.operator_cache import default_dirs
+    from nlospipe.reconstruction.operator_cache import default_dirs
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("NLOSPIPE_CACHE", raising=False)

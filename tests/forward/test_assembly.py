@@ -5,10 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+
+from nlospipe.forward.assembly import column_norms, support, transport_geometry
+from nlospipe.forward.operator import SparseTransport
+from nlospipe.forward.wall_patches import valid_pixels, wall_patches
 from nlospipe.rig.config import load_rig
 from nlospipe.rig.geometry import volume_grid
-from nlospipe.stages import model
-from nlospipe.transport.operator import SparseTransport
 
 SMALL = Path(__file__).resolve().parents[2] / "calib" / "rigs" / "small.toml"
 
@@ -16,17 +18,17 @@ SMALL = Path(__file__).resolve().parents[2] / "calib" / "rigs" / "small.toml"
 def _setup():
     rig = load_rig(SMALL)
     grid = volume_grid(rig)
-    index, points, normals = model.valid_pixels(rig)
-    patches = model.wall_patches(rig, index, points, normals, 2)
+    index, points, normals = valid_pixels(rig)
+    patches = wall_patches(rig, index, points, normals, 2)
     return rig, grid, patches, rig.settings.pmd.time_ns
 
 
 def test_cropping_keeps_every_nonzero_of_p():
     rig, grid, patches, time_ns = _setup()
-    reach = model.support(rig, patches, grid, time_ns, crop_time=True)
+    reach = support(rig, patches, grid, time_ns, crop_time=True)
     assert 0 < reach.bins.stop - reach.bins.start < len(time_ns)
-    full = SparseTransport(model.transport_geometry(rig, patches, grid, time_ns))
-    cropped = SparseTransport(model.transport_geometry(rig, patches, grid, time_ns[reach.bins]))
+    full = SparseTransport(transport_geometry(rig, patches, grid, time_ns))
+    cropped = SparseTransport(transport_geometry(rig, patches, grid, time_ns[reach.bins]))
     v = np.random.default_rng(0).random(grid.shape).astype(np.float32)
     out_full = full.forward(v)
     # nothing falls outside the cropped window, and inside it the two operators agree
@@ -37,11 +39,11 @@ def test_cropping_keeps_every_nonzero_of_p():
 
 def test_pruning_drops_only_weak_voxels():
     rig, grid, patches, time_ns = _setup()
-    none = model.support(rig, patches, grid, time_ns, prune=0.0)
+    none = support(rig, patches, grid, time_ns, prune=0.0)
     assert none.active is None and none.pruned_voxels == 0
-    strict = model.support(rig, patches, grid, time_ns, prune=0.9)
+    strict = support(rig, patches, grid, time_ns, prune=0.9)
     assert strict.pruned_voxels > 0 and strict.active is not None
-    norms = model.column_norms(SparseTransport(model.transport_geometry(rig, patches, grid, time_ns)))
+    norms = column_norms(SparseTransport(transport_geometry(rig, patches, grid, time_ns)))
     # the pruned voxels are the weakly seen ones
     assert norms[~strict.active].max() < norms[strict.active].max()
 
@@ -62,8 +64,8 @@ def test_a_box_that_reaches_the_wall_keeps_its_far_voxels():
     # the same layers, plus those down to the wall
     reaching = VoxelGrid((grid.origin[0], grid.origin[1], 0.5 * dz), grid.voxel_size,
                          (nz + near_layers, grid.shape[1], grid.shape[2]))
-    alone = model.support(rig, patches, far, time_ns, crop_time=False, prune=1e-3)
-    with_wall = model.support(rig, patches, reaching, time_ns, crop_time=False, prune=1e-3)
+    alone = support(rig, patches, far, time_ns, crop_time=False, prune=1e-3)
+    with_wall = support(rig, patches, reaching, time_ns, crop_time=False, prune=1e-3)
     kept_alone = np.ones(far.shape, bool) if alone.active is None else alone.active
     kept = np.ones(reaching.shape, bool) if with_wall.active is None else with_wall.active
     np.testing.assert_array_equal(kept[near_layers:], kept_alone)
@@ -71,11 +73,12 @@ def test_a_box_that_reaches_the_wall_keeps_its_far_voxels():
 
 
 def test_column_norms_of_a_sparse_operator_are_exact():
-    """The numba column sums (model.column_norms) against scipy's, on a random CSR matrix."""
+    """The numba column sums (column_norms) against scipy's, on a random CSR matrix."""
     import numpy as np
     import scipy.sparse as sp
-    from nlospipe.stages.model import column_norms
-    from nlospipe.transport.operator import SparseTransport
+
+    from nlospipe.forward.assembly import column_norms
+    from nlospipe.forward.operator import SparseTransport
 
     rng = np.random.default_rng(3)
     matrix = sp.random(60, 24, density=0.3, format="csr", random_state=rng, dtype=np.float32)

@@ -1,13 +1,14 @@
-"""The noise weights of time-resolved transients (``stages/noise_weights.py``) and the weighted
+"""The noise weights of time-resolved transients (``reconstruction/noise_weights.py``) and the weighted
 column norms the solvers normalise with."""
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
+
+from nlospipe.forward.assembly import column_norms
+from nlospipe.forward.operator import SparseTransport
+from nlospipe.reconstruction.noise_weights import FLOOR_RELATIVE, poisson_weights, resolve_noise_model
 from nlospipe.solvers.linop import MatrixLinop
-from nlospipe.stages.model import column_norms
-from nlospipe.stages.noise_weights import FLOOR_RELATIVE, poisson_weights, resolve_noise_model
-from nlospipe.transport.operator import SparseTransport
 
 
 def _pulse_and_tail(n_bins=200):

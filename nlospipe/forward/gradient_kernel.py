@@ -2,7 +2,7 @@ r"""The least-squares gradient ``A^T W (W A x - b)`` in one pass over a CSR matr
 
 A gradient method (FISTA in :mod:`nlospipe.solvers.nnls`) needs, every iteration, the residual
 ``r = W A x - b`` and the gradient ``g = A^T W r`` for the stored transport ``A = P`` and the
-noise weights ``W = diag(w)``. With :class:`~nlospipe.transport.kernels.CsrKernel` that is two
+noise weights ``W = diag(w)``. With :class:`~nlospipe.forward.kernels.CsrKernel` that is two
 products, one on ``P`` and one on the CSR matrix of ``P^T``, each streaming its own copy of the
 values and indices. Here one pass over the rows of ``P`` does both: for row ``i``
 
@@ -23,7 +23,7 @@ Bytes streamed per gradient: ``nnz (4 + 2)`` (or ``nnz (4 + 4)`` beyond 65536 ac
 plus ``R`` row pointers, weights and data, against ``2 nnz (4 + 4)`` for the two products.
 The transpose is no longer needed at all (``nnz (4 + 4)`` bytes of memory less).
 
-Accumulation: float32 for the row sums (as :class:`~nlospipe.transport.kernels.CsrKernel`),
+Accumulation: float32 for the row sums (as :class:`~nlospipe.forward.kernels.CsrKernel`),
 float32 for each block's copy of ``g``, the copies summed in float64, and ``||r||^2`` in
 float64. The gradient differs from the two-product one by rounding only (a test bounds the
 difference against a float64 product).
@@ -36,7 +36,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit, prange
 
-from nlospipe.transport.kernels import _LAUNCH_LOCK, balanced_row_blocks
+from nlospipe.forward.kernels import _LAUNCH_LOCK, balanced_row_blocks
 
 U16_MAX_COLUMNS = np.iinfo(np.uint16).max + 1
 """Active columns up to which the renumbered column indices are stored as uint16."""

@@ -1,4 +1,4 @@
-"""Tests of the light-transport operator P (nlospipe.transport.operator).
+"""Tests of the light-transport operator P (nlospipe.forward.operator).
 
 The fast paths (CSR matrix and matrix-free) are checked against each other, against the
 pure-Python reference loop, and against amplitudes and arrival times worked out by hand
@@ -11,9 +11,8 @@ import math
 
 import numpy as np
 import pytest
-from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.solvers.linop import dot_test
-from nlospipe.transport.operator import (
+
+from nlospipe.forward.operator import (
     ProceduralTransport,
     SparseTransport,
     TimeBins,
@@ -26,6 +25,8 @@ from nlospipe.transport.operator import (
     estimate_sparse_nnz,
     sparse_nbytes,
 )
+from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
+from nlospipe.solvers.linop import dot_test
 
 KERNELS = ("linear", "gaussian")
 FWHM_NS = 0.3
@@ -138,7 +139,7 @@ def test_dot_test_float32(kernel, form, masked):
 def test_procedural_column_norms_are_the_matrix_ones(kernel, window):
     """``ProceduralTransport.column_square_sums`` is exact: the squared column norms of the sparse
     matrix, with and without row weights, taps outside the window left out."""
-    from nlospipe.stages.model import column_norms
+    from nlospipe.forward.assembly import column_norms
 
     geom = _dot_geom(kernel, masked=True)
     if window == "cut_end":
@@ -611,7 +612,7 @@ def test_the_directly_built_transpose_equals_the_transpose_of_p(window):
 def test_the_stage_operator_builds_its_transpose_only_for_an_adjoint():
     """build_operator (the stages' P) leaves P^T to the first adjoint, built then from the
     geometry's compiled loops: NNLS, which takes one pass over P, never pays for it."""
-    from nlospipe.stages.model import build_operator
+    from nlospipe.reconstruction.operator_cache import build_operator
 
     geom = make_geom("linear", bins=WINDOWS[sorted(WINDOWS)[0]], wall_points=_wall_points(5, 4))
     op, _ = build_operator(geom)
@@ -632,8 +633,8 @@ def test_the_memory_check_counts_what_the_solve_holds_besides_the_matrix():
     """build_operator refuses above --max-memory: the matrix, plus its transpose where the solve
     applies it, plus the one-pass kernel's indices where it reads P in one pass."""
     from nlospipe.errors import NlosError
-    from nlospipe.stages.model import ONE_PASS_MEMORY_FACTOR, build_operator
-    from nlospipe.transport.operator import estimate_sparse_bytes
+    from nlospipe.forward.operator import estimate_sparse_bytes
+    from nlospipe.reconstruction.operator_cache import ONE_PASS_MEMORY_FACTOR, build_operator
 
     geom = make_geom("linear", bins=WINDOWS[sorted(WINDOWS)[0]], wall_points=_wall_points(5, 4))
     matrix_gb = estimate_sparse_bytes(geom) / 1e9
@@ -651,7 +652,7 @@ def test_concurrent_adjoints_build_the_transpose_once(monkeypatch):
     import threading
     import time
 
-    import nlospipe.transport.operator as operator_module
+    import nlospipe.forward.operator as operator_module
 
     geom = make_geom("linear", bins=WINDOWS[sorted(WINDOWS)[0]], wall_points=_wall_points(5, 4))
     op = SparseTransport(geom)

@@ -55,7 +55,7 @@ FLOOR_RELATIVE = 0.05
 
 def time_resolved(transient_input: bool, time_model: str, depth_substeps: int) -> bool:
     """Whether the input is a time-resolved transient, the data the ``auto`` noise weights and
-    orientation pass (:mod:`nlospipe.stages.orientation`) are for: transient input, time model
+    orientation pass (:mod:`nlospipe.reconstruction.orientation`) are for: transient input, time model
     ``none``, depth sampled finer than the voxel edge (``depth_substeps > 1``, as for the NNLS
     solver and the data support)."""
     return transient_input and time_model == "none" and depth_substeps > 1

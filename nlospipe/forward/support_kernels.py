@@ -17,7 +17,7 @@ float64: the wall leg ``|x - w| = sqrt(max(|x|^2 - 2 x.w + |w|^2, 0))`` and the 
   and the voxel lit by the spot) and the count of those whose data hold signal near its arrival
   bin ``rint((path / c - t_0) / dt)``, read from a (patches, bins) mask.
 
-Every launch holds :data:`nlospipe.transport.kernels._LAUNCH_LOCK` (numba's ``workqueue`` layer
+Every launch holds :data:`nlospipe.forward.kernels._LAUNCH_LOCK` (numba's ``workqueue`` layer
 does not allow two launches at once).
 """
 
@@ -26,7 +26,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from nlospipe.transport.kernels import _LAUNCH_LOCK
+from nlospipe.forward.kernels import _LAUNCH_LOCK
 
 
 @njit(parallel=True, cache=True, nogil=True)

@@ -28,8 +28,8 @@ import math
 
 import numpy as np
 
+from nlospipe.forward.support_kernels import data_votes
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.transport.support_kernels import data_votes
 
 NEED_FRACTION = 0.9
 """Fraction of a voxel's patches whose data must hold signal at its arrival time."""
@@ -100,7 +100,7 @@ MIN_QUIET_BINS = 16
 
 def background(data: np.ndarray, quiet_bins: np.ndarray | None) -> np.ndarray:
     """Each patch's constant background (ambient light, dark counts): the median of its samples in
-    ``quiet_bins`` (bins no path from the box reaches, :meth:`nlospipe.stages.model.Support.quiet_bins`).
+    ``quiet_bins`` (bins no path from the box reaches, :meth:`nlospipe.forward.assembly.Support.quiet_bins`).
     Zeros where fewer than :data:`MIN_QUIET_BINS` bins are quiet. The median ignores a peak from
     outside the box (the wall's own first bounce) that covers less than half of those bins. A
     render holds exactly zero there, so it is left as it is."""

@@ -284,7 +284,7 @@ class CsrKernel:
     ----------
     matrix
         A scipy CSR matrix (or array) with float32 values; its arrays are shared, not
-        copied. int32 indices are the fast path :func:`nlospipe.transport.operator.build_sparse`
+        copied. int32 indices are the fast path :func:`nlospipe.forward.operator.build_sparse`
         produces; wider index arrays are narrowed to int32 (one copy) when their values
         fit, else kept int64 (compiled on first use).
     blocks_per_thread

@@ -5,11 +5,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from nlospipe.grid import VoxelGrid
+from nlospipe.reconstruction.surface import detection_threshold, surface_maps
 from nlospipe.rig.config import load_rig
 from nlospipe.rig.geometry import auto_depth_substeps, volume_grid
 from nlospipe.stages.evaluate import compare, same_columns
-from nlospipe.stages.surface import detection_threshold, surface_maps
 
 RIGS = Path(__file__).resolve().parents[2] / "calib" / "rigs"
 GRID = VoxelGrid((0.0, 0.0, 1.0), (0.05, 0.05, 0.05), (10, 6, 8))
@@ -100,7 +101,7 @@ class _Store:
 
 
 def test_default_detection_follows_the_units_the_input_recorded():
-    from nlospipe.stages.surface import DEFAULT_RELATIVE, DEFAULT_THRESHOLD, volume_detection
+    from nlospipe.reconstruction.surface import DEFAULT_RELATIVE, DEFAULT_THRESHOLD, volume_detection
 
     assert volume_detection(_Store({})) == (DEFAULT_THRESHOLD, DEFAULT_RELATIVE)  # calibrated rigs
     assert volume_detection(_Store({"calibrated_units": False})) == (None, DEFAULT_RELATIVE)  # imports
@@ -113,7 +114,7 @@ def test_threshold_zero_detects_no_empty_column_and_a_nan_voxel_blinds_nothing()
     reported at the box's front face); a few NaN voxels (a damaged store read with --no-verify) leave
     the relative reference, and so the detection, of the other columns as they were (it was inf)."""
     from nlospipe.grid import VoxelGrid
-    from nlospipe.stages.surface import surface_maps
+    from nlospipe.reconstruction.surface import surface_maps
 
     grid = VoxelGrid((0.0, 0.0, 1.0), (0.05, 0.05, 0.05), (6, 4, 5))
     volume = np.zeros(grid.shape, np.float32)

@@ -1,13 +1,14 @@
-"""P of oriented facets (transport/facets.py) against plain numpy sums over the facet samples, with
+"""P of oriented facets (forward/facets.py) against plain numpy sums over the facet samples, with
 and without the footprint in time, and against a fine point sampling of the facet."""
 
 import math
 
 import numpy as np
 import pytest
+
+from nlospipe.forward.facets import FacetBudgetError, build_facet_sparse, facet_normals
+from nlospipe.forward.operator import TimeBins, TransportGeometry
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.transport.facets import FacetBudgetError, build_facet_sparse, facet_normals
-from nlospipe.transport.operator import TimeBins, TransportGeometry
 
 
 def _geometry(kernel="linear"):

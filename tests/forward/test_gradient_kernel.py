@@ -4,11 +4,12 @@ import numba
 import numpy as np
 import pytest
 import scipy.sparse as sp
+
+from nlospipe.forward.gradient_kernel import U16_MAX_COLUMNS, ResidualGradientKernel
+from nlospipe.forward.operator import SparseTransport
 from nlospipe.solvers.linop import Compose, MatrixLinop, Multiply
 from nlospipe.solvers.nnls import NNLSSettings, solve_nnls
 from nlospipe.solvers.power import operator_norm_squared
-from nlospipe.transport.gradient_kernel import U16_MAX_COLUMNS, ResidualGradientKernel
-from nlospipe.transport.operator import SparseTransport
 
 
 def _matrix(n_rows, n_cols, density, seed, empty_cols=()):
@@ -156,8 +157,8 @@ def test_the_gradient_on_active_columns_is_the_full_one_restricted():
 
 
 def test_active_transport_is_the_operator_on_its_active_voxels():
+    from nlospipe.forward.operator import ActiveTransport
     from nlospipe.solvers.linop import dot_test
-    from nlospipe.transport.operator import ActiveTransport
 
     op = _transport(seed=14)
     rng = np.random.default_rng(15)

@@ -7,9 +7,10 @@ import numba
 import numpy as np
 import pytest
 import scipy.sparse as sp
+
+from nlospipe.forward.kernels import CsrKernel, _index_array, balanced_row_blocks, csr_matvec_blocks
+from nlospipe.forward.operator import SparseTransport
 from nlospipe.solvers.linop import dot_test
-from nlospipe.transport.kernels import CsrKernel, _index_array, balanced_row_blocks, csr_matvec_blocks
-from nlospipe.transport.operator import SparseTransport
 
 
 def random_csr(rng, n_rows, n_cols, density, empty_rows=0.0):
@@ -196,7 +197,7 @@ def test_sparse_transport_dot_test_and_dtype():
 @pytest.mark.parametrize("rows", [40, 3])
 def test_transpose_in_row_order_matches_scipy(threads, rows):
     """Serial and in parallel blocks; 3 rows with 2 empty: more blocks than rows holding entries."""
-    from nlospipe.transport.kernels import transpose_in_row_order
+    from nlospipe.forward.kernels import transpose_in_row_order
 
     rng = np.random.default_rng(11)
     m = random_csr(rng, rows, 25, 0.2, 0.3)

@@ -2,7 +2,7 @@
 
 A coarse solve (voxel edge ``f`` times the fine one) costs about ``f^3`` times less than the fine
 solve. Its volume ``v_c`` (nz_c, ny_c, nx_c) on the coarse grid is read as a surface
-(:func:`nlospipe.stages.surface.surface_maps`): per coarse column ``C`` the confidence
+(:func:`nlospipe.reconstruction.surface.surface_maps`): per coarse column ``C`` the confidence
 ``a_C = max_k v_c[k, C]`` (units of ``v``: albedo x cosines x covered fraction of the voxel face)
 and the peak depth ``z_C`` (metres from the wall, parabola-refined). A coarse column is a *seed*
 when ``a_C >= t`` (default ``t`` = the detection threshold, 0.1).
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.surface import DEFAULT_THRESHOLD, surface_maps
+from nlospipe.reconstruction.surface import DEFAULT_THRESHOLD, surface_maps
 
 SEED_FRACTION = 1.0
 """Seed threshold as a fraction of the detection threshold (1.0 x 0.1 in units of ``v``)."""

@@ -2,8 +2,10 @@
 
 import numpy as np
 import pytest
+
+from nlospipe.forward.operator import TimeBins, TransportGeometry, build_sparse
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.stages.data_support import (
+from nlospipe.reconstruction.data_support import (
     MIN_QUIET_BINS,
     OUTLIER_FACTOR,
     background,
@@ -13,7 +15,6 @@ from nlospipe.stages.data_support import (
     signal_level,
     tolerance_bins,
 )
-from nlospipe.transport.operator import TimeBins, TransportGeometry, build_sparse
 
 LASER, SPOT, CAMERA, NORMAL = (np.array(v, float) for v in ([1.1, 0, 2.0], [-0.7, 0, 0], [1.0, 0, 2.0], [0, 0, 1.0]))
 STEP_NS = 0.01 / C_LIGHT_M_PER_NS  # 1 cm of path per bin
