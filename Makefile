@@ -1,5 +1,6 @@
 # nlospipe: two commands on a fresh machine.
-#   make test   set up .venv, then run the linter (ruff) and the test suite; make lint: the linter alone
+#   make test   set up .venv, then run the linters (ruff, import-linter's layer contracts) and the tests;
+#               make lint: the linters alone
 #   make demo   set up .venv, then simulate -> reconstruct -> render on the simulated rig
 #   make bench  set up .venv, then run the paper and validation benchmarks (docs/benchmarks.md)
 #   make repro  set up .venv, then reproduce the paper's section 6 (docs/reproductions.md); repro-quick: small rig
@@ -21,10 +22,12 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	$(BIN)/ruff check nlospipe tests scripts
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest
 
 lint: $(STAMP)
 	$(BIN)/ruff check nlospipe tests scripts
+	$(BIN)/lint-imports
 
 demo: $(STAMP)
 	bash scripts/demo.sh $(BIN)/nlospipe $(RUN)

@@ -62,7 +62,8 @@ KERNELS = ("linear", "gaussian")
 GAUSSIAN_TRUNCATION_SIGMAS = 3.0
 _FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 _INT32_MAX = np.iinfo(np.int32).max
-_HASH_VERSION = b"nlospipe.forward.geometry/v1"
+# frozen: the package was called transport when the format was fixed; changing it would orphan every cached P
+_HASH_VERSION = b"nlospipe.transport.geometry/v1"
 _DEFAULT_PAIRS_PER_CHUNK = 1 << 21
 
 

@@ -312,3 +312,31 @@ def test_an_all_zero_sweep_is_refused(stores, small_rig, tmp_path):
     with pytest.raises(NlosError, match="all zero: the sweep saw no modulated light"):
         calibrate(tmp_path / "zero.zarr", tmp_path / "c.zarr", small_rig)
     assert not (tmp_path / "c.zarr").exists()
+
+
+def test_reconstruct_and_prefactor_pair_a_capture_alike(stores, small_rig, tmp_path):
+    """One loader (stages/inputs.py): reconstruct takes the calibrated wall map as prefactor does,
+    and refuses a calibration whose phases differ from the capture's, as prefactor does."""
+    from nlospipe.stages.inputs import read_capture_inputs
+    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+
+    files = write_target_images(small_rig, tmp_path / "target", TargetImageSettings(rows=4, cols=5, fill=0.7))
+    calibrate(stores["sweep"], tmp_path / "calib.zarr", small_rig, geometry_path=files["geometry"])
+    capture, calib = open_store(stores["capture"]), open_store(tmp_path / "calib.zarr", "calibration")
+    paired = read_capture_inputs(capture, calib)
+    assert paired.geometry_source == "calibration"
+    rows, cols = paired.pixel_index[:, 0], paired.pixel_index[:, 1]
+    np.testing.assert_array_equal(paired.wall_points, calib.array("wall_points")[rows, cols])
+    problem = load_problem(stores["capture"], tmp_path / "calib.zarr", ReconstructSettings(voxel_size_m=0.1))
+    assert problem.info["geometry"] == "calibration"
+    assert read_capture_inputs(capture, calib, "rig").geometry_source == "rig"
+    nominal = load_problem(stores["capture"], stores["calib"], ReconstructSettings(voxel_size_m=0.1))
+    assert nominal.info["geometry"] == "rig"
+
+    with EditedStore(stores["calib"], tmp_path / "phases.zarr") as edited:
+        edited["phases_deg"] = edited["phases_deg"][...] + 45.0
+    for run in (lambda: load_problem(stores["capture"], tmp_path / "phases.zarr", ReconstructSettings()),
+                lambda: prefactor(stores["capture"], tmp_path / "t.zarr", tmp_path / "phases.zarr",
+                                  PrefactorSettings("tikhonov"))):
+        with pytest.raises(NlosError, match="mismatched phases between the capture and the calibration"):
+            run()
