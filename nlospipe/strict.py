@@ -1,19 +1,24 @@
 """Strict loading of typed, frozen settings from TOML-like mappings.
 
 A settings class is a frozen dataclass whose fields may carry metadata built by
-:func:`field_spec`: a unit, a closed range and a help text. :func:`load_dataclass`
+:func:`field_spec`: a unit, a range, choices and a help text. :func:`load_dataclass`
 turns a mapping into such a dataclass and rejects, naming the dotted key:
 
 - keys that the dataclass does not have (typos are never silently ignored);
 - missing required keys;
 - values of the wrong type (bool is not accepted for a number);
 - numbers outside the declared range, vectors of the wrong length.
+
+:func:`check_fields` makes the same checks on an instance built in Python (a settings class calls
+it from ``__post_init__``), so the Python API refuses what a settings file or the CLI refuses.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import numbers
 import types
 import typing
 from typing import Any, Mapping
@@ -21,46 +26,57 @@ from typing import Any, Mapping
 from nlospipe.errors import SettingsError
 
 
-def field_spec(default=dataclasses.MISSING, *, unit: str = "", lo=None, hi=None, lo_open=False,
-               length: int | None = None, choices=None, doc: str = ""):
+def field_spec(default=dataclasses.MISSING, *, unit: str = "", lo=None, hi=None, lo_open=False, hi_open=False,
+               length: int | None = None, choices=None, doc: str = "", hint: str = ""):
     """A dataclass field with validation metadata.
 
     ``lo``/``hi`` bound numbers (or every element of a vector) inclusively unless
-    ``lo_open`` makes the lower bound strict; ``length`` fixes a vector length;
-    ``choices`` lists the allowed strings.
+    ``lo_open``/``hi_open`` make that bound strict; ``length`` fixes a vector length;
+    ``choices`` lists the allowed strings; ``hint`` is appended to an out-of-range message
+    (e.g. ``0: auto``, or how to write a fraction).
     """
-    meta = dict(unit=unit, lo=lo, hi=hi, lo_open=lo_open, length=length, choices=choices, doc=doc)
+    meta = dict(unit=unit, lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open, length=length, choices=choices, doc=doc,
+                hint=hint)
     if isinstance(default, (list, dict)):
         raise TypeError("use a tuple for vector defaults")
     return dataclasses.field(default=default, metadata=meta)
 
 
-def _check_number(key: str, value: Any, meta: Mapping, integer: bool) -> float | int:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+def _check_number(key: str, value: Any, meta: Mapping, integer: bool, built: bool = False) -> float | int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise SettingsError(f"{key}: expected a number, got {value!r}")
-    if integer and not float(value).is_integer():
+    # a mapping's 3.0 loads as 3; a built instance keeps what it was given, so an int field needs an int
+    if integer and (not isinstance(value, numbers.Integral) if built else not float(value).is_integer()):
         raise SettingsError(f"{key}: expected an integer, got {value!r}")
     if not math.isfinite(value):
         raise SettingsError(f"{key}: must be finite, got {value!r}")
     lo, hi = meta.get("lo"), meta.get("hi")
     unit = f" {meta['unit']}" if meta.get("unit") else ""
+    hint = f"; {meta['hint']}" if meta.get("hint") else ""  # (must be >= 0; 0: auto)
     if lo is not None and (value <= lo if meta.get("lo_open") else value < lo):
         op = ">" if meta.get("lo_open") else ">="
-        raise SettingsError(f"{key}: {value}{unit} is out of range (must be {op} {lo}{unit})")
-    if hi is not None and value > hi:
-        raise SettingsError(f"{key}: {value}{unit} is out of range (must be <= {hi}{unit})")
+        raise SettingsError(f"{key}: {value}{unit} is out of range (must be {op} {lo}{unit}{hint})")
+    if hi is not None and (value >= hi if meta.get("hi_open") else value > hi):
+        op = "<" if meta.get("hi_open") else "<="
+        raise SettingsError(f"{key}: {value}{unit} is out of range (must be {op} {hi}{unit}{hint})")
     return int(value) if integer else float(value)
 
 
-def _convert(key: str, value: Any, annotation, meta: Mapping):
+def _convert(key: str, value: Any, annotation, meta: Mapping, built: bool = False):
+    """``value`` of a mapping converted to ``annotation`` (checked against ``meta``); ``built``: the value
+    of an instance's field instead (:func:`check_fields`), where a nested dataclass is an instance."""
     origin = typing.get_origin(annotation)
     args = typing.get_args(annotation)
     if origin in (typing.Union, types.UnionType):
         non_none = [a for a in args if a is not type(None)]
         if value is None:
             return None
-        return _convert(key, value, non_none[0], meta)
+        return _convert(key, value, non_none[0], meta, built)
     if dataclasses.is_dataclass(annotation):
+        if built:
+            if not isinstance(value, annotation):
+                raise SettingsError(f"{key}: expected {annotation.__name__} settings, got {value!r}")
+            return value  # it checked itself when it was built
         if not isinstance(value, Mapping):
             raise SettingsError(f"{key}: expected a table, got {value!r}")
         return load_dataclass(annotation, value, prefix=key)
@@ -69,7 +85,7 @@ def _convert(key: str, value: Any, annotation, meta: Mapping):
             raise SettingsError(f"{key}: expected true or false, got {value!r}")
         return value
     if annotation in (int, float):
-        return _check_number(key, value, meta, integer=annotation is int)
+        return _check_number(key, value, meta, integer=annotation is int, built=built)
     if annotation is str:
         if not isinstance(value, str):
             raise SettingsError(f"{key}: expected a string, got {value!r}")
@@ -84,8 +100,26 @@ def _convert(key: str, value: Any, annotation, meta: Mapping):
         if length is not None and len(value) != length:
             raise SettingsError(f"{key}: expected {length} values, got {len(value)}")
         element = args[0]
-        return tuple(_convert(f"{key}[{i}]", v, element, meta) for i, v in enumerate(value))
+        return tuple(_convert(f"{key}[{i}]", v, element, meta, built) for i, v in enumerate(value))
     raise TypeError(f"unsupported settings annotation {annotation!r} for {key}")
+
+
+@functools.cache
+def _hints(cls) -> dict:
+    return typing.get_type_hints(cls)
+
+
+def check_fields(instance) -> None:
+    """Check every field of the dataclass ``instance`` against its annotation and :func:`field_spec`
+    metadata, as :func:`load_dataclass` checks a mapping: None only where the annotation allows it,
+    no bool for a number, an integer for an int, finite numbers within their range, strings among
+    their choices, vectors of their length; a nested settings field must hold an instance of its
+    class (which checked itself). Raises :class:`SettingsError` whose message starts with the field
+    name (``voxel_size_m: 5.0 m is out of range (must be <= 1.0 m)``). Call it first in a settings
+    class's ``__post_init__``."""
+    hints = _hints(type(instance))
+    for f in dataclasses.fields(instance):
+        _convert(f.name, getattr(instance, f.name), hints[f.name], f.metadata, built=True)
 
 
 def load_dataclass(cls, mapping: Mapping[str, Any], prefix: str = ""):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from nlospipe.errors import SettingsError
 from nlospipe.rig.config import RigSettings, load_rig, rig_from_dict
-from nlospipe.strict import load_dataclass, to_plain
+from nlospipe.strict import check_fields, field_spec, load_dataclass, to_plain
 
 SMALL_RIG_PATH = Path(__file__).resolve().parents[2] / "calib" / "rigs" / "small.toml"
 
@@ -226,3 +226,64 @@ def test_tables_with_defaults_are_still_strict(small_rig):
     plain["sensor"] = {"bogus": 1}
     with pytest.raises(SettingsError, match=r"unknown key 'sensor\.bogus'"):
         load_dataclass(RigSettings, plain)
+
+
+# --- check_fields: the same checks on an instance built in Python ----------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class _Inner:
+    x: int = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class _Checked:
+    edge_m: float | None = field_spec(None, unit="m", lo=0.001, hi=1.0)
+    count: int = field_spec(0, lo=0, hint="0: auto")
+    fraction: float = field_spec(0.5, lo=0.0, hi=1.0, hi_open=True)
+    rate: float = field_spec(1.0, lo=0.0, lo_open=True)
+    mode: str = field_spec("a", choices=("a", "b"))
+    flag: bool = field_spec(False)
+    point: tuple[float, ...] = field_spec((0.0, 0.0, 0.0), length=3, lo=-1.0)
+    inner: _Inner = dataclasses.field(default_factory=_Inner)
+
+    def __post_init__(self):
+        check_fields(self)
+
+
+@pytest.mark.parametrize("changes, message", [
+    (dict(edge_m=5.0), "edge_m: 5.0 m is out of range (must be <= 1.0 m)"),
+    (dict(edge_m=0.0), "edge_m: 0.0 m is out of range (must be >= 0.001 m)"),
+    (dict(edge_m=float("nan")), "edge_m: must be finite, got nan"),
+    (dict(edge_m=float("inf")), "edge_m: must be finite, got inf"),
+    (dict(edge_m="0.1"), "edge_m: expected a number, got '0.1'"),
+    (dict(edge_m=True), "edge_m: expected a number, got True"),  # bool is not a number
+    (dict(count=-1), "count: -1 is out of range (must be >= 0; 0: auto)"),
+    (dict(count=2.0), "count: expected an integer, got 2.0"),  # an instance keeps what it got: no 2.0 for an int
+    (dict(count=None), "count: expected a number, got None"),  # None only where the annotation allows it
+    (dict(fraction=1.0), "fraction: 1.0 is out of range (must be < 1.0)"),  # hi_open
+    (dict(rate=0.0), "rate: 0.0 is out of range (must be > 0.0)"),
+    (dict(mode="c"), "mode: 'c' is not one of 'a', 'b'"),
+    (dict(flag=1), "flag: expected true or false, got 1"),
+    (dict(point=(0.0, 0.0)), "point: expected 3 values, got 2"),
+    (dict(point=(0.0, -2.0, 0.0)), "point[1]: -2.0 is out of range (must be >= -1.0)"),
+    (dict(inner={"x": 1}), "inner: expected _Inner settings, got {'x': 1}"),
+])
+def test_check_fields_refuses_what_load_dataclass_refuses(changes, message):
+    with pytest.raises(SettingsError) as info:
+        _Checked(**changes)
+    assert str(info.value) == message
+
+
+def test_check_fields_accepts_valid_instances_unchanged():
+    ok = _Checked(edge_m=1, count=np.int64(3), fraction=np.float32(0.25), point=[0.0, 1.0, 2.0])
+    assert ok.edge_m == 1 and ok.count == 3 and ok.point == [0.0, 1.0, 2.0]  # checked, not converted
+    assert _Checked(edge_m=None, fraction=0.0).edge_m is None
+    with pytest.raises(SettingsError, match="count: expected an integer"):  # numpy floats are no integers either
+        _Checked(count=np.float64(2.0))
+
+
+def test_load_dataclass_keeps_converting_and_honours_hi_open():
+    loaded = load_dataclass(_Checked, {"count": 3.0, "edge_m": 1, "fraction": 0.0})
+    assert loaded.count == 3 and isinstance(loaded.count, int) and isinstance(loaded.edge_m, float)
+    with pytest.raises(SettingsError, match=re.escape("fraction: 1.0 is out of range (must be < 1.0)")):
+        load_dataclass(_Checked, {"fraction": 1.0})
