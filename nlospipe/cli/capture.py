@@ -71,8 +71,6 @@ def capture(
         usb_devices,
     )
 
-    if device not in ("sim", "usb"):
-        raise SettingsError(f"--device must be 'sim' or 'usb', got {device!r}")
     if resume and overwrite:
         raise SettingsError("give --resume or --overwrite, not both")
     if calibration and scene is not None:
@@ -81,22 +79,11 @@ def capture(
         raise SettingsError("--sim-fault needs --device sim")
     if device == "sim" and port is not None:
         raise SettingsError("--port is for --device usb")
-    rig_loaded = load_rig_option(rig)
-    if not calibration:
-        from nlospipe.rig.geometry import time_window_note
-
-        note = time_window_note(rig_loaded)
-        if note:
-            console.print(note, markup=False)
     if device == "sim":
-        from nlospipe.scenes.catalog import SCENES
-
         if not calibration and scene is None:
             scene = "letters"
-        if scene is not None and scene not in SCENES:
-            raise SettingsError(f"unknown scene {scene!r}; choose one of: {', '.join(SCENES)}")
-        if samples_per_voxel < 1:
-            raise SettingsError("--samples-per-voxel must be at least 1")
+        if calibration and samples_per_voxel < 1:  # not recorded for a calibration, but refused all the same
+            raise SettingsError(f"--samples-per-voxel: {samples_per_voxel} is out of range (must be >= 1)")
         sim = dict(seed=seed, ambient=ambient, samples_per_voxel=None if calibration else samples_per_voxel)
     else:
         sim = {}
@@ -105,9 +92,19 @@ def capture(
                                    dark_frames=dark_frames, duty_cycle=duty_cycle, outlier_sigma=outlier_sigma,
                                    device=device, scene=scene, **sim)
     except ValueError as exc:
-        raise SettingsError(with_flag_names(str(exc), {"frames": "--frames", "dark_frames": "--dark-frames",
-                                                       "outlier_sigma": "--outlier-sigma",
-                                                       "the shutter list": "the --shutter-us list"})) from exc
+        message = with_flag_names(str(exc), {"frames": "--frames", "dark_frames": "--dark-frames",
+                                             "duty_cycle": "--duty-cycle", "outlier_sigma": "--outlier-sigma",
+                                             "device": "--device", "scene": "--scene", "seed": "--seed",
+                                             "samples_per_voxel": "--samples-per-voxel",
+                                             "shutters_us": "--shutter-us"}, leading_only=True)
+        raise SettingsError(with_flag_names(message, {"the shutter list": "the --shutter-us list"})) from exc
+    rig_loaded = load_rig_option(rig)
+    if not calibration:
+        from nlospipe.rig.geometry import time_window_note
+
+        note = time_window_note(rig_loaded)
+        if note:
+            console.print(note, markup=False)
     kind = "calibration_capture" if calibration else "capture"
     state = preflight(rig_loaded, settings, output, resume=resume, overwrite=overwrite)
     if resume and state == "complete":

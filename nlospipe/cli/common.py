@@ -45,13 +45,16 @@ def user_errors(command):
     return wrapper
 
 
-def with_flag_names(message: str, flags: dict[str, str]) -> str:
+def with_flag_names(message: str, flags: dict[str, str], leading_only: bool = False) -> str:
     """``message`` of a settings class with its field names (``tv_weight``) replaced by the command's
-    flags (``--tv``), so a refusal names what the user typed."""
+    flags (``--tv``), so a refusal names what the user typed; ``leading_only``: only the field name a
+    message starts with (``kernel: ...``, as :func:`nlospipe.strict.check_fields` writes them), for
+    settings whose other messages use such words as plain words."""
     import re
 
     for field, flag in flags.items():
-        message = re.sub(rf"(?<![\w-]){re.escape(field)}(?!\w)", flag, message)
+        pattern = rf"^{re.escape(field)}(?=[:\[])" if leading_only else rf"(?<![\w-]){re.escape(field)}(?!\w)"
+        message = re.sub(pattern, flag, message)
     return message
 
 

@@ -48,7 +48,7 @@ def prefactor(
     except ValueError as exc:
         raise SettingsError(with_flag_names(str(exc), {
             "iterations": "--iterations", "lambda_res": "--lambda-res", "lambda_t": "--lambda-t",
-            "lambda_s": "--lambda-s", "tol": "--tol", "the Huber threshold": "--huber (the Huber threshold)"})) from exc
+            "lambda_s": "--lambda-s", "tol": "--tol", "huber": "--huber"})) from exc
     try:
         settings = PrefactorSettings(method, tikhonov_lambda, tikhonov_rule, kaiser_beta, heide, geometry)
     except ValueError as exc:

@@ -104,16 +104,22 @@ def reconstruct(
     from nlospipe.stages.reconstruct import ReconstructSettings
     from nlospipe.stages.reconstruct import reconstruct as run
 
-    if kernel not in ("linear", "gaussian"):
-        raise SettingsError(f"--kernel must be linear or gaussian, got {kernel!r}")
-    if operator not in ("sparse", "procedural"):
-        raise SettingsError(f"--operator must be sparse or procedural, got {operator!r}")
-    if voxel_size is not None and not (0.001 <= voxel_size <= 1.0):
-        raise SettingsError("--voxel-size must be between 0.001 and 1 m")
-    if not (0 < max_memory < float("inf")):
-        raise SettingsError(f"--max-memory must be a positive number of GB, got {max_memory}")
-    if pixel_bin < 0:
-        raise SettingsError("--pixel-bin must be 0 (auto) or positive")
+    try:
+        settings = ReconstructSettings(voxel_size_m=voxel_size, pixel_bin=pixel_bin, kernel=kernel, operator=operator,
+                                       max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
+                                       time_blur_fwhm_ns=time_blur, time_model=time_model,
+                                       coarse_factor=coarse_to_fine, depth_substeps=depth_substeps,
+                                       solver=solver_name, data_support=data_support, noise_model=noise_model,
+                                       orientation=orientation,
+                                       cache_dir=str(cache_dir) if cache_dir is not None else None)
+    except ValueError as exc:
+        raise SettingsError(with_flag_names(str(exc), {
+            "voxel_size_m": "--voxel-size", "pixel_bin": "--pixel-bin", "kernel": "--kernel", "operator": "--operator",
+            "max_memory_gb": "--max-memory", "whiten": "--whiten", "time_blur_fwhm_ns": "--time-blur",
+            "prune": "--prune", "time_model": "--time-model", "coarse_factor": "--coarse-to-fine",
+            "depth_substeps": "--depth-substeps", "solver": "--solver", "data_support": "--data-support",
+            "noise_model": "--noise-model", "orientation": "--orientation", "cache_dir": "--cache-dir"},
+            leading_only=True)) from exc
     solver = ADMMSettings()
     changes = {k: v for k, v in (("tv_weight", tv_weight), ("l1_weight", l1_weight), ("max_iter", max_iter))
                if v is not None}
@@ -134,20 +140,6 @@ def reconstruct(
                                                        "l1_weight": "--l1", "tv_weight": "--tv",
                                                        "irl1_rounds": "--irl1-rounds",
                                                        "variant": "--variant"})) from exc
-    if not 0 <= whiten < float("inf"):  # also refuses NaN
-        raise SettingsError(f"--whiten must be a finite number >= 0, got {whiten}")
-    if not 0 <= prune < 1:
-        raise SettingsError("--prune must be in [0, 1)")
-    if not 0 <= coarse_to_fine <= 8:
-        raise SettingsError("--coarse-to-fine must be 0 (auto), 1 (off) or a factor up to 8")
-    if time_blur is not None and not 0 <= time_blur < float("inf"):
-        raise SettingsError(f"--time-blur must be a finite number >= 0 ns, got {time_blur}")
-    settings = ReconstructSettings(voxel_size_m=voxel_size, pixel_bin=pixel_bin, kernel=kernel, operator=operator,
-                                   max_memory_gb=max_memory, whiten=whiten, crop_time=crop_time, prune=prune,
-                                   time_blur_fwhm_ns=time_blur, time_model=time_model, coarse_factor=coarse_to_fine,
-                                   depth_substeps=depth_substeps, solver=solver_name, data_support=data_support,
-                                   noise_model=noise_model, orientation=orientation,
-                                   cache_dir=str(cache_dir) if cache_dir is not None else None)
     path = run(input, output, calibration, settings, solver, overwrite, RichProgress(), nnls)
     console.print(f"wrote volume store {path}")
 

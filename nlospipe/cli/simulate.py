@@ -20,17 +20,16 @@ SAMPLES_HELP = "surface samples per voxel edge (sub-voxel sampling of the contin
 
 
 def _scene_settings(scene, frames, seed, ambient, samples_per_voxel):
+    from nlospipe.cli.common import with_flag_names
     from nlospipe.errors import SettingsError
-    from nlospipe.scenes.catalog import SCENES
     from nlospipe.stages.simulate import SceneSettings
 
-    if scene not in SCENES:
-        raise SettingsError(f"unknown scene {scene!r}; choose one of: {', '.join(SCENES)}")
-    if frames < 1:
-        raise SettingsError("--frames must be at least 1")
-    if samples_per_voxel < 1:
-        raise SettingsError("--samples-per-voxel must be at least 1")
-    return SceneSettings(scene, frames, seed, ambient, samples_per_voxel)
+    try:
+        return SceneSettings(scene, frames, seed, ambient, samples_per_voxel)
+    except ValueError as exc:
+        raise SettingsError(with_flag_names(str(exc), {"scene": "--scene", "frames": "--frames", "seed": "--seed",
+                                                       "samples_per_voxel": "--samples-per-voxel"},
+                                            leading_only=True)) from exc
 
 
 @app.command("capture")
@@ -155,17 +154,17 @@ def target(
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help="write into a non-empty folder"),
 ):
     """Synthetic images of a dot-grid target on the wall (and the laser spot) for calibrate --geometry."""
+    from nlospipe.cli.common import with_flag_names
     from nlospipe.cli.display import console
     from nlospipe.errors import SettingsError
     from nlospipe.stages.target_images import TargetImageSettings, write_target_images
 
-    if rows < 2 or cols < 2:
-        raise SettingsError("--rows and --cols must be at least 2")
-    if not 0.1 <= fill <= 0.95:
-        raise SettingsError("--fill must be between 0.1 and 0.95")
-    if views < 0 or noise < 0:
-        raise SettingsError("--views and --noise must be >= 0")
-    files = write_target_images(load_rig_option(rig), output,
-                                TargetImageSettings(rows, cols, fill, views, noise, seed, perturb), overwrite)
+    try:
+        settings = TargetImageSettings(rows, cols, fill, views, noise, seed, perturb)
+    except ValueError as exc:
+        raise SettingsError(with_flag_names(str(exc), {name: f"--{name}" for name in ("rows", "cols", "fill", "views",
+                                                                                    "noise", "seed")},
+                                            leading_only=True)) from exc
+    files = write_target_images(load_rig_option(rig), output, settings, overwrite)
     spot = "spot.tif" if files["spot_in_view"] else "no spot image (the rig's laser spot is outside the view)"
     console.print(f"wrote wall.tif, {files['views']} view(s), {spot}, geometry.toml and truth.npz to {output}")

@@ -44,11 +44,14 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from nlospipe import strict
 from nlospipe.solvers.cg import conjugate_gradient
 from nlospipe.solvers.gradient import GradientXY
 from nlospipe.solvers.linop import Identity, Linop, Vstack
 from nlospipe.solvers.power import operator_norm_squared
 from nlospipe.solvers.prox import project_heightfield, project_nonnegative, soft_threshold
+
+VARIANTS = ("linearized", "exact")
 
 
 @dataclass(frozen=True)
@@ -67,32 +70,24 @@ class ADMMSettings:
     preconditioning, :func:`solve_irl1`; needs the column norms).
     """
 
-    tv_weight: float = 0.01
-    l1_weight: float = 0.05
-    heightfield: bool = True
-    nonnegative: bool = True
-    rho: float = 0.03
-    irl1_rounds: int = 3
-    irl1_eps: float = 0.1
-    max_iter: int = 30
-    cg_iterations: int = 5
-    cg_tol: float = 1e-4
-    eps_abs: float = 1e-4
-    eps_rel: float = 1e-3
-    variant: str = "exact"
-    adaptive_rho: bool = True
-    precondition: bool = False
+    tv_weight: float = strict.field_spec(0.01, lo=0.0, doc="lambda of the TV prior, relative to ||A^T b||_inf")
+    l1_weight: float = strict.field_spec(0.05, lo=0.0, doc="theta of the weighted L1 prior, relative to ||A^T b||_inf")
+    heightfield: bool = strict.field_spec(True, doc="the omega height-field prior")
+    nonnegative: bool = strict.field_spec(True, doc="constrain v >= 0")
+    rho: float = strict.field_spec(0.03, lo=0.0, lo_open=True, doc="initial penalty")
+    irl1_rounds: int = strict.field_spec(3, lo=1, doc="IRL1 re-weighting rounds (paper: 3)")
+    irl1_eps: float = strict.field_spec(0.1, lo=0.0, lo_open=True, doc="IRL1 epsilon (paper: 0.1)")
+    max_iter: int = strict.field_spec(30, lo=1, doc="iterations per IRL1 round")
+    cg_iterations: int = strict.field_spec(5, doc="CG iterations per v-step")
+    cg_tol: float = strict.field_spec(1e-4, doc="CG tolerance per v-step")
+    eps_abs: float = strict.field_spec(1e-4, doc="absolute stopping tolerance")
+    eps_rel: float = strict.field_spec(1e-3, doc="relative stopping tolerance")
+    variant: str = strict.field_spec("exact", choices=VARIANTS, doc="v-step: exact (standard ADMM) or linearized")
+    adaptive_rho: bool = strict.field_spec(True, doc="balance the residuals by changing rho")
+    precondition: bool = strict.field_spec(False, doc="solve for the column-normalised volume")
 
     def __post_init__(self):
-        if self.variant not in ("linearized", "exact"):
-            raise ValueError(f"variant must be 'linearized' or 'exact', got {self.variant!r}")
-        for name in ("tv_weight", "l1_weight"):
-            if not getattr(self, name) >= 0 or not np.isfinite(getattr(self, name)):  # NaN fails both
-                raise ValueError(f"{name} must be a finite non-negative number, got {getattr(self, name)!r}")
-        if not (self.rho > 0 and self.irl1_eps > 0):
-            raise ValueError("rho and irl1_eps must be positive")
-        if self.irl1_rounds < 1 or self.max_iter < 1:
-            raise ValueError("irl1_rounds and max_iter must be at least 1")
+        strict.check_fields(self)
 
 
 @dataclass

@@ -49,7 +49,7 @@ import numpy as np
 from nlospipe.solvers.admm import ADMMResult, IterationRecord
 from nlospipe.solvers.linop import Compose, Linop, Multiply
 from nlospipe.solvers.power import operator_norm_squared
-from nlospipe.strict import field_spec
+from nlospipe.strict import check_fields, field_spec
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -59,22 +59,15 @@ class NNLSSettings:
     stop, ``l1_weight`` theta relative to the weight at which the empty volume is optimal (0: plain
     NNLS)."""
 
-    max_iter: int = field_spec(60, lo=1, hi=100000, doc="iterations at most (60: measured, docs/reconstruct.md)")
-    facet_max_iter: int = field_spec(200, lo=1, hi=100000,
+    max_iter: int = field_spec(60, lo=1, doc="iterations at most (60: measured, docs/reconstruct.md)")
+    facet_max_iter: int = field_spec(200, lo=1,
                                      doc="iterations at most in the orientation pass's solve on facets "
                                          "(200: measured, docs/reconstruct.md)")
-    tol: float = field_spec(1e-3, lo=0.0, hi=1.0, doc="relative change of w at which to stop")
+    tol: float = field_spec(1e-3, lo=0.0, hi=1.0, hi_open=True, doc="relative change of w at which to stop")
     l1_weight: float = field_spec(0.0, lo=0.0, hi=1.0, doc="L1 weight on the column-normalised volume, relative")
 
     def __post_init__(self):
-        for name in ("max_iter", "facet_max_iter"):
-            value = getattr(self, name)
-            if not (isinstance(value, int) and value >= 1):
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
-        if not (0.0 <= self.tol < 1.0):
-            raise ValueError(f"tol must be in [0, 1), got {self.tol!r}")
-        if not (0.0 <= self.l1_weight <= 1.0):
-            raise ValueError(f"l1_weight must be in [0, 1], got {self.l1_weight!r}")
+        check_fields(self)
 
 
 def solve_nnls(data_op: Linop, data: np.ndarray, column_norms: np.ndarray,

@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nlospipe.errors import NlosError, SettingsError
+from nlospipe import strict
+from nlospipe.errors import NlosError
 from nlospipe.grid import C_LIGHT_M_PER_NS
 from nlospipe.progress import QUIET
 from nlospipe.rig.compare import check_same_rig
@@ -37,6 +38,9 @@ from nlospipe.transport import correlation_fit as cf
 DEFAULT_PATCH_PX = 8
 """Side of the default calibration patch at the image centre (the simulator's)."""
 
+MODELS = ("measured", "harmonic")
+
+
 @dataclass(frozen=True)
 class CalibrateSettings:
     """Settings of ``nlospipe calibrate``.
@@ -47,21 +51,15 @@ class CalibrateSettings:
     ambient_dn       laser-off A + B in DN (overrides the store's; None: from the store or the rig model)
     """
 
-    model: str = "measured"
-    saturation_limit: float = cf.SATURATION_LIMIT
-    time_offset_ns: float = 0.0
-    ambient_dn: float | None = None
+    model: str = strict.field_spec("measured", choices=MODELS, doc="C from the sweep itself or its harmonic fit")
+    saturation_limit: float = strict.field_spec(cf.SATURATION_LIMIT, lo=0.0, lo_open=True, hi=1.0,
+                                                hint="a fraction of full scale: 0.8 is 80 %",
+                                                doc="rows with a tap above this fraction of ADC full scale go")
+    time_offset_ns: float = strict.field_spec(0.0, unit="ns", doc="known electronic offset added to every delay")
+    ambient_dn: float | None = strict.field_spec(None, unit="DN", lo=0.0, doc="laser-off A + B (None: the store's)")
 
     def __post_init__(self):
-        if self.model not in ("measured", "harmonic"):
-            raise SettingsError(f"model must be 'measured' or 'harmonic', got {self.model!r}")
-        if not 0.0 < self.saturation_limit <= 1.0:
-            raise SettingsError(f"saturation_limit must be in (0, 1], a fraction of full scale (0.8 is 80 %), "
-                                f"got {self.saturation_limit:g}")
-        if not np.isfinite(self.time_offset_ns):
-            raise SettingsError("time_offset_ns must be finite")
-        if self.ambient_dn is not None and not (np.isfinite(self.ambient_dn) and self.ambient_dn >= 0):
-            raise SettingsError(f"ambient_dn must be finite and >= 0, got {self.ambient_dn}")
+        strict.check_fields(self)
 
 
 def patch_pixels(rig: Rig, metadata: dict) -> tuple[np.ndarray, np.ndarray]:

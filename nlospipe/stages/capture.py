@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nlospipe import strict
 from nlospipe.devices.camera import FRAME_PERIOD_MAX_US, Roi, difference_images
 from nlospipe.devices.errors import DeviceError, DeviceLimitError
 from nlospipe.devices.modulation import (
@@ -50,6 +51,7 @@ from nlospipe.rig.calibration_patch import calibration_patch, sweep_delays_ns
 from nlospipe.rig.compare import DATA_SECTIONS, rig_differences
 from nlospipe.rig.config import Rig
 from nlospipe.rig.geometry import volume_grid, wall_map
+from nlospipe.scenes.catalog import SCENES
 from nlospipe.stores.inplace import Planned, create_in_place, reopen_in_place, take_lock
 from nlospipe.stores.schema import ArraySpec
 from nlospipe.stores.store import check_output_path, jsonable, now_utc, open_store, swap_into_place
@@ -115,6 +117,9 @@ uninterrupted one in these); the other ``acquisition/`` arrays record times, tem
 
 
 # -- settings and plan ---------------------------------------------------------------------------
+DEVICES = ("sim", "usb")
+
+
 @dataclass(frozen=True)
 class CaptureSettings:
     """Settings of ``nlospipe capture`` (recorded in the store; a resume must repeat them).
@@ -131,30 +136,24 @@ class CaptureSettings:
     scene, seed, ambient, samples_per_voxel   what the emulated camera sees (``--device sim``)
     """
 
-    frames: int
-    calibration: bool = False
-    shutters_us: tuple[int, ...] = ()
-    dark_frames: int | None = None
-    duty_cycle: float | None = None
-    outlier_sigma: float = 6.0
-    device: str = "sim"
-    scene: str | None = None
-    seed: int | None = None
-    ambient: bool | None = None
-    samples_per_voxel: int | None = None
+    frames: int = strict.field_spec(lo=1, doc="frames averaged per measurement")
+    calibration: bool = strict.field_spec(False, doc="record the calibration delay sweep")
+    shutters_us: tuple[int, ...] = strict.field_spec((), unit="us", doc="laser shutter per sub-frame (several: HDR)")
+    dark_frames: int | None = strict.field_spec(None, lo=0, doc="laser-off frames per frequency")
+    duty_cycle: float | None = strict.field_spec(None, lo=0.0, lo_open=True, hi=1.0, hi_open=True,
+                                                 hint="a fraction: 0.03 is 3 %", doc="laser duty cycle to pace for")
+    outlier_sigma: float = strict.field_spec(6.0, lo=0.0, doc="standard errors from the median frame to reject at")
+    device: str = strict.field_spec("sim", choices=DEVICES, doc="the devices or their emulators")
+    scene: str | None = strict.field_spec(None, doc="sim: hidden scene (one of SCENES); usb: a label")
+    seed: int | None = strict.field_spec(None, doc="sim: noise seed")
+    ambient: bool | None = strict.field_spec(None, doc="sim: ambient room light on or off")
+    samples_per_voxel: int | None = strict.field_spec(None, lo=1, doc="sim: surface samples per voxel edge")
 
     def __post_init__(self):
-        if self.frames < 1:
-            raise SettingsError("frames must be at least 1")
-        if self.dark_frames is not None and self.dark_frames < 0:
-            raise SettingsError("dark_frames must be >= 0")
-        if self.outlier_sigma < 0 or not math.isfinite(self.outlier_sigma):
-            raise SettingsError("outlier_sigma must be >= 0")
-        if self.device not in ("sim", "usb"):
-            raise SettingsError(f"device must be 'sim' or 'usb', got {self.device!r}")
-        if self.duty_cycle is not None and not 0.0 < self.duty_cycle < 1.0:
-            raise SettingsError(f"the duty cycle (--duty-cycle) is a fraction in (0, 1), got {self.duty_cycle:g}: "
-                                f"0.03 is 3 %")
+        strict.check_fields(self)
+        if self.device == "sim" and self.scene is not None and self.scene not in SCENES:
+            raise SettingsError(f"scene: {self.scene!r} is not one of {', '.join(map(repr, SCENES))} "
+                                f"(the emulated camera's scenes)")
         if self.calibration and len(self.shutters_us) > 1:
             raise SettingsError("an HDR shutter list is for scene captures; a calibration uses one shutter")
         if len(set(self.shutters_us)) != len(self.shutters_us):

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nlospipe.errors import NlosError, SettingsError
+from nlospipe import strict
+from nlospipe.errors import NlosError
 from nlospipe.progress import QUIET
 from nlospipe.rig.compare import check_same_rig
 from nlospipe.rig.config import rig_from_dict
@@ -36,6 +37,8 @@ from nlospipe.stores.schema import OPTIONAL_ARRAYS, TRUTH_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store, open_store
 
 METHODS = ("heide2013", "lin2014", "tikhonov")
+TIKHONOV_RULES = ("gcv", "discrepancy")
+GEOMETRY_SOURCES = ("auto", "calibration", "rig")
 RIG_METADATA_KEYS = ("grid", "signal_constant_e_m2", "ambient_electrons_on_axis", "gain_e_per_dn", "full_scale_dn",
                      "integration_time_ms")
 MAX_LISTED_PIXELS = 1000
@@ -47,24 +50,17 @@ class PrefactorSettings:
     largest singular value of C; None: chosen by ``tikhonov_rule``, gcv or discrepancy); Lin's
     ``kaiser_beta``; heide2013's settings; ``geometry`` (auto, calibration, rig)."""
 
-    method: str = "tikhonov"
-    tikhonov_lambda: float | None = None
-    tikhonov_rule: str = "gcv"
-    kaiser_beta: float = 6.0
+    method: str = strict.field_spec("tikhonov", choices=METHODS, doc="i-step solver")
+    tikhonov_lambda: float | None = strict.field_spec(None, lo=0.0, lo_open=True,
+                                                      doc="lambda relative to C's largest singular value "
+                                                          "(None: chosen by tikhonov_rule)")
+    tikhonov_rule: str = strict.field_spec("gcv", choices=TIKHONOV_RULES, doc="how Tikhonov's lambda is chosen")
+    kaiser_beta: float = strict.field_spec(6.0, lo=0.0, doc="lin2014: Kaiser window beta")
     heide: Heide2013Settings = field(default_factory=Heide2013Settings)
-    geometry: str = "auto"
+    geometry: str = strict.field_spec("auto", choices=GEOMETRY_SOURCES, doc="where the wall points come from")
 
     def __post_init__(self):
-        if self.method not in METHODS:
-            raise SettingsError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
-        if self.tikhonov_lambda is not None and not (np.isfinite(self.tikhonov_lambda) and self.tikhonov_lambda > 0):
-            raise SettingsError("tikhonov_lambda must be > 0")
-        if self.tikhonov_rule not in ("gcv", "discrepancy"):
-            raise SettingsError("tikhonov_rule must be gcv or discrepancy")
-        if not (np.isfinite(self.kaiser_beta) and self.kaiser_beta >= 0):
-            raise SettingsError("kaiser_beta must be >= 0")
-        if self.geometry not in ("auto", "calibration", "rig"):
-            raise SettingsError("geometry must be auto, calibration or rig")
+        strict.check_fields(self)
 
 
 @dataclass

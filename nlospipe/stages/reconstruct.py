@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nlospipe import strict
 from nlospipe.errors import NlosError, SettingsError, StoreError
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.progress import QUIET
@@ -33,6 +34,9 @@ from nlospipe.transport.operator import TransportGeometry
 
 TIME_MODELS = ("auto", "weighted", "response", "blur", "none")
 SOLVERS = ("auto", "admm", "nnls")
+KERNELS = ("linear", "gaussian")  # nlospipe.transport.operator.KERNELS
+OPERATORS = ("sparse", "procedural")
+DATA_SUPPORT_MODES = ("auto", "on", "off")
 
 
 @dataclass(frozen=True)
@@ -67,46 +71,34 @@ class ReconstructSettings:
     (:mod:`nlospipe.stages.orientation`): ``on``, ``off`` or ``auto`` (on where NNLS fits a
     time-resolved transient with the sparse linear-kernel operator)."""
 
-    voxel_size_m: float | None = None
-    pixel_bin: int = 0
-    kernel: str = "linear"
-    operator: str = "sparse"
-    max_memory_gb: float = 8.0
-    whiten: float = 3e-2
-    crop_time: bool = False
-    time_blur_fwhm_ns: float | None = None
-    prune: float = 1e-3
-    time_model: str = "auto"
-    coarse_factor: int = 0
-    depth_substeps: int = 0
-    solver: str = "auto"
-    data_support: str = "auto"
-    noise_model: str = "auto"
-    orientation: str = "auto"
-    cache_dir: str | None = None
+    voxel_size_m: float | None = strict.field_spec(None, unit="m", lo=0.001, hi=1.0, doc="voxel edge (None: the rig's)")
+    pixel_bin: int = strict.field_spec(0, lo=0, hint="0: auto", doc="N x N pixels binned into one wall patch (0: auto)")
+    kernel: str = strict.field_spec("linear", choices=KERNELS, doc="time kernel of P")
+    operator: str = strict.field_spec("sparse", choices=OPERATORS, doc="form of P: cached CSR matrix or matrix-free")
+    max_memory_gb: float = strict.field_spec(8.0, unit="GB", lo=0.0, lo_open=True, doc="largest sparse P to build")
+    whiten: float = strict.field_spec(3e-2, lo=0.0, doc="relative regularisation of the whitened C (0: off)")
+    crop_time: bool = strict.field_spec(False, doc="drop the time bins no path reaches")
+    time_blur_fwhm_ns: float | None = strict.field_spec(None, unit="ns", lo=0.0,
+                                                        doc="FWHM of the time blur after P (None: the laser pulse)")
+    prune: float = strict.field_spec(1e-3, lo=0.0, hi=1.0, hi_open=True,
+                                     doc="drop voxels below this fraction of their depth layer's strongest weight")
+    time_model: str = strict.field_spec("auto", choices=TIME_MODELS, doc="time model of a transient after P")
+    coarse_factor: int = strict.field_spec(0, lo=0, hi=8, hint="0: auto, 1: off",
+                                           doc="coarse-to-fine factor (0: auto, 1: off)")
+    depth_substeps: int = strict.field_spec(0, lo=0, hi=MAX_DEPTH_SUBSTEPS, hint="0: auto",
+                                            doc="depth steps per voxel edge (0: auto)")
+    solver: str = strict.field_spec("auto", choices=SOLVERS, doc="solver of the volume")
+    data_support: str = strict.field_spec("auto", choices=DATA_SUPPORT_MODES, doc="model only the voxels the data see")
+    noise_model: str = strict.field_spec("auto", choices=noise_weights.NOISE_MODELS,
+                                         doc="weights of the transient's samples")
+    orientation: str = strict.field_spec("auto", choices=orientation.ORIENTATION_MODES, doc="the pass on tilted facets")
+    cache_dir: str | None = strict.field_spec(None, doc="folder of the operator cache (None: the default)")
 
     def __post_init__(self):
-        if self.orientation not in orientation.ORIENTATION_MODES:
-            raise SettingsError(f"orientation must be one of {', '.join(orientation.ORIENTATION_MODES)}, "
-                                f"got {self.orientation!r}")
+        strict.check_fields(self)
         obstacles = orientation.orientation_obstacles(self.kernel, self.operator, self.coarse_factor > 1)
         if self.orientation == "on" and obstacles:  # refused before any work; the data term is known only later
             raise SettingsError(f"--orientation on: {orientation.ORIENTATION_NEEDS}; here: {', '.join(obstacles)}")
-        if self.noise_model not in noise_weights.NOISE_MODELS:
-            raise SettingsError(f"noise model must be one of {', '.join(noise_weights.NOISE_MODELS)}, "
-                                f"got {self.noise_model!r}")
-        if self.data_support not in ("auto", "on", "off"):
-            raise SettingsError(f"data support must be auto, on or off, got {self.data_support!r}")
-        if self.solver not in SOLVERS:
-            raise SettingsError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
-        if not (isinstance(self.depth_substeps, int) and 0 <= self.depth_substeps <= MAX_DEPTH_SUBSTEPS):
-            raise SettingsError(f"depth substeps must be an integer from 0 (auto) to {MAX_DEPTH_SUBSTEPS}, "
-                                f"got {self.depth_substeps!r}")
-        if not (isinstance(self.coarse_factor, int) and 0 <= self.coarse_factor <= 8):
-            raise SettingsError(f"coarse factor must be an integer from 0 (auto), 1 (off) to 8, "
-                                f"got {self.coarse_factor!r}")
-        if self.time_model not in TIME_MODELS:
-            raise SettingsError(f"time model must be one of {', '.join(TIME_MODELS)}, got {self.time_model!r}")
 
 
 class CorrelationLinop(Linop):
@@ -667,9 +659,10 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     coarse_edge = factor * fine.voxel_size[0]
     wall = model.capture_wall_map(rig, source) if source.kind == "capture" else None
     pixel_bin = resolve_pixel_bin(settings, source, rig, fine.voxel_size[0], wall)
-    problem = load_problem(input_path, calibration_path,
-                           replace(settings, voxel_size_m=coarse_edge, pixel_bin=pixel_bin, coarse_factor=1,
-                                   depth_substeps=1, solver="admm"), progress)  # the coarse solve is ADMM's
+    coarse_settings = replace(settings, pixel_bin=pixel_bin, coarse_factor=1, depth_substeps=1, solver="admm")
+    # a derived edge, not the user's: it may pass the 1 m that voxel_size_m allows (8 x 20 cm), as it always could
+    object.__setattr__(coarse_settings, "voxel_size_m", coarse_edge)
+    problem = load_problem(input_path, calibration_path, coarse_settings, progress)  # the coarse solve is ADMM's
     with progress.task(f"coarse solve ({coarse_edge * 100:g} cm voxels)",
                        total=solver.irl1_rounds * solver.max_iter) as advance:
         result = solve_irl1(problem.data_op, problem.data, solver, callback=lambda record: advance(1),

@@ -7,10 +7,12 @@ from pathlib import Path
 
 import numpy as np
 
+from nlospipe import strict
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.progress import QUIET
 from nlospipe.rig.config import Rig, rig_from_dict
 from nlospipe.rig.geometry import volume_grid
+from nlospipe.scenes.catalog import SCENES
 from nlospipe.simulator import rig_sim
 from nlospipe.simulator.noise import EXACT_FRAMES, TapModel
 from nlospipe.simulator.radiometry import ambient_electrons, signal_constant
@@ -23,11 +25,14 @@ class SceneSettings:
     """What is simulated: ``scene`` name, noise ``seed``, ``frames`` averaged, ``ambient`` light on/off,
     ``samples_per_voxel`` surface samples per voxel edge (sub-voxel sampling of the continuous surfaces)."""
 
-    scene: str
-    frames: int
-    seed: int = 0
-    ambient: bool = True
-    samples_per_voxel: int = 4
+    scene: str = strict.field_spec(choices=SCENES, doc="hidden scene")
+    frames: int = strict.field_spec(lo=1, doc="frames averaged per measurement")
+    seed: int = strict.field_spec(0, doc="random seed of the noise and the surface sampling")
+    ambient: bool = strict.field_spec(True, doc="ambient room light on or off")
+    samples_per_voxel: int = strict.field_spec(4, lo=1, doc="surface samples per voxel edge")
+
+    def __post_init__(self):
+        strict.check_fields(self)
 
 
 def _rig_metadata(rig: Rig) -> dict:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nlospipe import strict
 from nlospipe.errors import NlosError, OutputExistsError
 from nlospipe.rig.config import Rig
 from nlospipe.stores.file_set import write_file_set
@@ -30,14 +31,18 @@ class TargetImageSettings:
     ``noise`` image noise (the board is 0.9, dots 0.1); ``perturb`` the true camera; ``spot``
     world point of a laser spot to image (None: the rig's spot if it is in view)."""
 
-    rows: int = 5
-    cols: int = 7
-    fill: float = 0.6
-    views: int = 3
-    noise: float = 0.01
-    seed: int = 0
-    perturb: bool = True
-    spot: tuple[float, float, float] | None = None
+    rows: int = strict.field_spec(5, lo=2, doc="dots per column of the grid")
+    cols: int = strict.field_spec(7, lo=2, doc="dots per row of the grid")
+    fill: float = strict.field_spec(0.6, lo=0.1, hi=0.95, doc="fraction of the view's width the grid spans")
+    views: int = strict.field_spec(3, lo=0, doc="extra images of the board tilted towards the camera")
+    noise: float = strict.field_spec(0.01, lo=0.0, doc="image noise (board 0.9, dots 0.1)")
+    seed: int = strict.field_spec(0, doc="seed of the perturbed camera and the image noise")
+    perturb: bool = strict.field_spec(True, doc="true camera = the rig's perturbed slightly, or exact")
+    spot: tuple[float, float, float] | None = strict.field_spec(None, unit="m", length=3,
+                                                                doc="world point of a laser spot to image")
+
+    def __post_init__(self):
+        strict.check_fields(self)
 
 
 def true_camera(rig: Rig, seed: int, perturb: bool = True):

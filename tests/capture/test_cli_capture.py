@@ -122,16 +122,17 @@ def test_usb_path_runs_the_same_driver_against_the_emulated_backend(tmp_path, ri
 
 
 @pytest.mark.parametrize("args, message", [
-    (("--device", "gpu"), "--device must be 'sim' or 'usb'"),
+    (("--device", "gpu"), "--device: 'gpu' is not one of 'sim', 'usb'"),
     (("--device", "sim", "--calibration", "--scene", "letters"), "--scene does not apply"),
     (("--device", "usb", "--sim-fault", "usb-absent"), "--sim-fault needs --device sim"),
-    (("--device", "sim", "--scene", "teapot"), "unknown scene 'teapot'"),
+    (("--device", "sim", "--scene", "teapot"), "--scene: 'teapot' is not one of 'letters', 'albedo',"),
     (("--device", "sim", "--sim-fault", "meltdown@3"), "bad fault 'meltdown@3'"),
     (("--device", "sim", "--shutter-us", "5000"), "shutter 5000 us is outside"),
-    (("--device", "sim", "--frames", "0"), "--frames must be at least 1"),
-    (("--device", "sim", "--dark-frames", "-1"), "--dark-frames must be >= 0"),
+    (("--device", "sim", "--frames", "0"), "--frames: 0 is out of range (must be >= 1)"),
+    (("--device", "sim", "--dark-frames", "-1"), "--dark-frames: -1 is out of range (must be >= 0)"),
     (("--device", "sim", "--resume", "--overwrite"), "not both"),
-    (("--device", "sim", "--duty-cycle", "4"), "the duty cycle (--duty-cycle) is a fraction in (0, 1), got 4"),
+    (("--device", "sim", "--duty-cycle", "4"),
+     "--duty-cycle: 4.0 is out of range (must be < 1.0; a fraction: 0.03 is 3 %)"),
     (("--device", "sim", "--duty-cycle", "0.05"), "duty cycle 5 % is not below the 4 % limit"),
     (("--device", "sim", "--duty-cycle", "1e-6"), "longer than the camera can be told (71.6 min)"),
 ])

@@ -126,13 +126,13 @@ def test_unknown_scene_is_named(tmp_path, command):
     out = tmp_path / "x.zarr"
     result = invoke("simulate", command, "--rig", RIG, "--scene", "teapot", "-o", out)
     assert result.exit_code == 1
-    assert "unknown scene 'teapot'" in result.text and "letters" in result.text
+    assert "--scene: 'teapot' is not one of 'letters', 'albedo'," in result.text
     assert not out.exists()
 
 
 def test_bad_frames_is_refused(tmp_path):
     result = invoke("simulate", "capture", "--rig", RIG, "--frames", "0", "-o", tmp_path / "x.zarr")
-    assert result.exit_code == 1 and "--frames must be at least 1" in result.text
+    assert result.exit_code == 1 and "--frames: 0 is out of range (must be >= 1)" in result.text
     assert list(tmp_path.iterdir()) == []
 
 

@@ -65,11 +65,12 @@ def test_settings_refusals_name_the_flag_not_the_field(tmp_path, small_capture):
     result = runner.invoke(app, ["prefactor", str(capture), "--calibration", str(calibration), "-o",
                                  str(tmp_path / "t.zarr"), "--method", "heide2013", "--iterations", "0"])
     text = " ".join(result.output.split())
-    assert result.exit_code == 1 and "--iterations must be at least 1, got 0" in text and "Traceback" not in text
+    assert result.exit_code == 1 and "Traceback" not in text
+    assert "--iterations: 0 is out of range (must be >= 1)" in text
     result = runner.invoke(app, ["reconstruct", str(capture), "--calibration", str(calibration), "-o",
                                  str(tmp_path / "v.zarr"), "--tv", "-1"])
     text = " ".join(result.output.split())
-    assert result.exit_code == 1 and "--tv must be a finite non-negative number" in text and "tv_weight" not in text
+    assert result.exit_code == 1 and "--tv: -1.0 is out of range (must be >= 0.0)" in text and "tv_weight" not in text
 
 
 def test_a_hopeless_grid_is_refused_before_the_support_pass(tmp_path, small_capture):

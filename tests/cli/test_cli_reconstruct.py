@@ -453,9 +453,22 @@ def test_evaluate_warns_when_the_truth_is_not_the_volumes_input(stores, tmp_path
 
 
 def test_bad_options_are_named(stores):
+    """ReconstructSettings refuses them (the Python API refuses the same); the message names the flag and the limit."""
     folder, paths = stores
-    for args, words in ((("--kernel", "cubic"), "--kernel"), (("--operator", "dense"), "--operator"),
-                        (("--voxel-size", "5"), "--voxel-size"), (("--variant", "fast"), "variant")):
+    for args, words in ((("--kernel", "cubic"), "--kernel: 'cubic' is not one of 'linear', 'gaussian'"),
+                        (("--operator", "dense"), "--operator: 'dense' is not one of 'sparse', 'procedural'"),
+                        (("--voxel-size", "5"), "--voxel-size: 5.0 m is out of range (must be <= 1.0 m)"),
+                        (("--voxel-size", "0.0001"), "--voxel-size: 0.0001 m is out of range (must be >= 0.001 m)"),
+                        (("--max-memory", "0"), "--max-memory: 0.0 GB is out of range (must be > 0.0 GB)"),
+                        (("--max-memory", "inf"), "--max-memory: must be finite, got inf"),
+                        (("--pixel-bin", "-1"), "--pixel-bin: -1 is out of range (must be >= 0; 0: auto)"),
+                        (("--whiten", "nan"), "--whiten: must be finite, got nan"),
+                        (("--prune", "1"), "--prune: 1.0 is out of range (must be < 1.0)"),
+                        (("--coarse-to-fine", "9"),
+                         "--coarse-to-fine: 9 is out of range (must be <= 8; 0: auto, 1: off)"),
+                        (("--time-blur", "-1"), "--time-blur: -1.0 ns is out of range (must be >= 0.0 ns)"),
+                        (("--depth-substeps", "9"), "--depth-substeps: 9 is out of range (must be <= 8; 0: auto)"),
+                        (("--variant", "fast"), "--variant: 'fast' is not one of 'linearized', 'exact'")):
         code, out = run("reconstruct", paths["transient"], "-o", folder / "x.zarr", *args)
         assert code == 1 and words in out, out
 
@@ -525,7 +538,7 @@ def test_time_model_of_a_prefactored_transient(stores):
                     "--time-model", "blur")
     assert code == 1 and "applies to transient input only" in out
     code, out = run("reconstruct", prefactored, "-o", folder / "x.zarr", "--time-model", "sharp")
-    assert code == 1 and "time model must be one of" in out
+    assert code == 1 and "--time-model: 'sharp' is not one of 'auto', 'weighted', 'response', 'blur', 'none'" in out
     volume = folder / "volume-response.zarr"
     assert run("reconstruct", prefactored, "-o", volume, *FAST)[0] == 0
     assert open_store(volume).metadata["model"]["time_model"] == "weighted"
@@ -599,7 +612,7 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     assert 0 < record["band_voxels"] < record["first_voxels"]
     assert record["first_solve"]["iterations"] <= 10 and metadata["convergence"]["iterations"] <= 7
     code, out = run("reconstruct", paths["tilted"], "-o", tmp_path / "f.zarr", "--facet-iter", "0")
-    assert code == 1 and "--facet-iter must be a positive integer" in out
+    assert code == 1 and "--facet-iter: 0 is out of range (must be >= 1)" in out
     assert not (tmp_path / "f.zarr").exists()
     code, out = run("info", volume, "--quick")
     assert code == 0 and "noise model: poisson" in out and "orientation pass:" in out
@@ -609,7 +622,7 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     assert code == 1 and "--orientation on" in out and "sparse operator" in out
     assert not (tmp_path / "p.zarr").exists()
     code, out = run("reconstruct", paths["tilted"], "-o", tmp_path / "q.zarr", "--orientation", "sometimes")
-    assert code == 1 and "orientation must be one of auto, on, off" in out
+    assert code == 1 and "--orientation: 'sometimes' is not one of 'auto', 'on', 'off'" in out
     # a P of facets above --max-memory is not built (its non-zeros are counted first): the first
     # solve is kept, and the record says why. The same first solve as above gives the same band,
     # so the facet P of that run needs exactly facet_nnz x FACET_BYTES_PER_NNZ bytes

@@ -145,7 +145,7 @@ def test_the_returned_volume_is_nonnegative_where_the_settings_say_so():
 def test_settings_are_validated():
     with pytest.raises(ValueError, match="variant"):
         ADMMSettings(variant="fast")
-    with pytest.raises(ValueError, match="non-negative"):
+    with pytest.raises(ValueError, match=r"l1_weight: -1.0 is out of range \(must be >= 0.0\)"):
         ADMMSettings(l1_weight=-1.0)
 
 

@@ -240,7 +240,7 @@ def test_prefactor_input_errors(stores, paper_rig, tmp_path):
         prefactor(stores["capture"], tmp_path / "t.zarr", None)
     with pytest.raises(StoreError, match="does not exist"):
         prefactor(stores["capture"], tmp_path / "t.zarr", tmp_path / "nothere.zarr")
-    with pytest.raises(NlosError, match="method must be one of"):
+    with pytest.raises(NlosError, match="method: 'fourier' is not one of 'heide2013', 'lin2014', 'tikhonov'"):
         PrefactorSettings("fourier")
 
 

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nlospipe import strict
 from nlospipe.solvers.istep import IStepResult, residual_stats
 from nlospipe.solvers.istep.tikhonov import tikhonov
 from nlospipe.solvers.linop import Linop, Vstack
@@ -54,25 +55,17 @@ from nlospipe.solvers.primal_dual import ChambollePock, huber, prox_huber_conjug
 class Heide2013Settings:
     """Weights of the objective (module docstring), iterations and the residual tolerance."""
 
-    lambda_res: float = 1.0
-    lambda_t: float = 5.0
-    lambda_s: float = 0.3
-    huber: float = 0.05
-    iterations: int = 50
-    tol: float = 1e-3
-    nonnegative: bool = True
+    lambda_res: float = strict.field_spec(1.0, lo=0.0, lo_open=True, doc="weight of the data term (chi-square units)")
+    lambda_t: float = strict.field_spec(5.0, lo=0.0, doc="weight of the temporal Huber prior")
+    lambda_s: float = strict.field_spec(0.3, lo=0.0, doc="weight of the spatial Huber prior")
+    huber: float = strict.field_spec(0.05, lo=0.0, lo_open=True,
+                                     doc="Huber threshold, in units of a typical transient peak")
+    iterations: int = strict.field_spec(50, lo=1, doc="primal-dual iterations")
+    tol: float = strict.field_spec(1e-3, lo=0.0, doc="relative primal and dual residual to stop at")
+    nonnegative: bool = strict.field_spec(True, doc="constrain i >= 0")
 
     def __post_init__(self):
-        if self.lambda_res <= 0:
-            raise ValueError("lambda_res must be > 0")
-        if self.lambda_t < 0 or self.lambda_s < 0:
-            raise ValueError("lambda_t and lambda_s must be >= 0")
-        if self.huber <= 0:
-            raise ValueError("the Huber threshold must be > 0")
-        if self.iterations < 1:
-            raise ValueError(f"iterations must be at least 1, got {self.iterations}")
-        if self.tol < 0:
-            raise ValueError("tol must be >= 0")
+        strict.check_fields(self)
 
 
 class RowsTimesMatrix(Linop):
