@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from nlospipe.grid import C_LIGHT_M_PER_NS
+from nlospipe.reconstruction.problem import ReconstructSettings, load_problem, time_blur_matrix
 from nlospipe.stages.interchange import import_tal
-from nlospipe.stages.reconstruct import ReconstructSettings, load_problem, time_blur_matrix
 from nlospipe.stages.validation import VOLUME, VOXEL_M
 
 

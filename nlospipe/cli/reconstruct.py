@@ -90,9 +90,9 @@ def reconstruct(
 
     from nlospipe.cli.display import RichProgress, console
     from nlospipe.errors import SettingsError
+    from nlospipe.reconstruction.problem import ReconstructSettings
     from nlospipe.solvers.admm import ADMMSettings
     from nlospipe.solvers.nnls import NNLSSettings
-    from nlospipe.stages.reconstruct import ReconstructSettings
     from nlospipe.stages.reconstruct import reconstruct as run
 
     try:

@@ -30,7 +30,7 @@ columns.
 ``reconstruct`` applies the weights by default (``noise_model`` ``auto``) to time-resolved
 transients: transient input whose time model is ``none`` and whose depth is sampled finer than
 the voxel edge (imported renders). PMD captures keep their own noise model
-(:func:`nlospipe.stages.reconstruct.whitening`). So do transients pre-factored from them,
+(:func:`nlospipe.reconstruction.problem.whitening`). So do transients pre-factored from them,
 whose recovered samples ring in time and go negative, so that smoothing them does not
 estimate their variance. The simulator's exact transients at a PMD rig's resolution are
 noise-free, and they keep uniform weights too: on the small rig's tilted board the weights

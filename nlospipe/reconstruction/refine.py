@@ -28,7 +28,7 @@ coarse depth planes there, detects 40-46 % of the empty columns. At the detectio
 no dilation the false positives stay at the whole-grid solve's level; a dilation of one coarse
 column raised recall and false positives by about 0.1 each.
 
-Everything here is a pure array function; :func:`nlospipe.stages.reconstruct.coarse_to_fine`
+Everything here is a pure array function; :func:`nlospipe.reconstruction.problem.coarse_to_fine`
 runs the coarse solve.
 """
 

@@ -55,7 +55,7 @@ from nlospipe.strict import check_fields, field_spec
 @dataclass(frozen=True, kw_only=True)
 class NNLSSettings:
     """``max_iter`` iterations at most (``facet_max_iter`` in the solve on facets of the orientation
-    pass, :func:`nlospipe.stages.reconstruct.solve_problem`), ``tol`` relative change at which to
+    pass, :func:`nlospipe.reconstruction.problem.solve_problem`), ``tol`` relative change at which to
     stop, ``l1_weight`` theta relative to the weight at which the empty volume is optimal (0: plain
     NNLS)."""
 

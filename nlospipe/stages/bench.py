@@ -69,8 +69,8 @@ CONFIGS = ("full", "prefactored", "fast", "fbp", "c2f", "precond")
 def preset(name: str, voxel_size_m: float | None, pixel_bin: int, rig):
     """(ReconstructSettings, ADMMSettings) of a named preset."""
     from nlospipe.forward.wall_patches import auto_bin
+    from nlospipe.reconstruction.problem import ReconstructSettings
     from nlospipe.solvers.admm import ADMMSettings
-    from nlospipe.stages.reconstruct import ReconstructSettings
 
     if name == "full":
         return ReconstructSettings(voxel_size_m, pixel_bin, coarse_factor=1), ADMMSettings()
@@ -97,9 +97,9 @@ def filtered_backprojection(data_op, data: np.ndarray) -> np.ndarray:
 def _run_config(args) -> dict:
     """Child process: one configuration on one capture; returns timings, memory, operator size, metrics."""
     config, capture, calibration, out_dir, voxel, pixel_bin = args
+    from nlospipe.reconstruction.problem import coarse_to_fine, load_problem, rig_of
     from nlospipe.solvers.admm import solve_irl1
     from nlospipe.stages.evaluate import compare, truth_for
-    from nlospipe.stages.reconstruct import coarse_to_fine, load_problem, rig_of
     from nlospipe.stores.store import open_store
 
     rig = rig_of(open_store(capture))

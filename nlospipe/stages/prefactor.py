@@ -29,8 +29,8 @@ import numpy as np
 from nlospipe import strict
 from nlospipe.errors import NlosError
 from nlospipe.progress import QUIET
+from nlospipe.reconstruction.inputs import GEOMETRIES, read_capture_inputs, signal_warning
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings
-from nlospipe.stages.inputs import GEOMETRIES, read_capture_inputs, signal_warning
 from nlospipe.stores.schema import OPTIONAL_ARRAYS, TRUTH_ARRAYS
 from nlospipe.stores.store import check_output_path, create_store, open_store
 
@@ -79,7 +79,7 @@ class PrefactorInput:
 
 
 def load_inputs(capture, calibration, geometry: str = "auto") -> PrefactorInput:
-    """Pair the two stores (:func:`nlospipe.stages.inputs.read_capture_inputs`: its checks and its
+    """Pair the two stores (:func:`nlospipe.reconstruction.inputs.read_capture_inputs`: its checks and its
     choice of wall geometry) and gather the arrays, masking saturated and non-finite pixels."""
     paired = read_capture_inputs(capture, calibration, geometry)
     h = paired.measurements.copy()

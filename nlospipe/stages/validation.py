@@ -117,16 +117,16 @@ def prepare_pmd(transient: Path, folder: Path) -> tuple[Path, Path]:
 def _run_config(args) -> dict:
     """Child process: one configuration on one imported scene."""
     config, transient, calibration = args
-    from nlospipe.reconstruction.surface import default_detection
-    from nlospipe.stages.bench import filtered_backprojection
-    from nlospipe.stages.evaluate import compare, truth_for
-    from nlospipe.stages.reconstruct import (
+    from nlospipe.reconstruction.problem import (
         ReconstructSettings,
         choose_solver,
         load_problem,
         relative_residual,
         solve_problem,
     )
+    from nlospipe.reconstruction.surface import default_detection
+    from nlospipe.stages.bench import filtered_backprojection
+    from nlospipe.stages.evaluate import compare, truth_for
     from nlospipe.stores.store import open_store
 
     settings = ReconstructSettings()

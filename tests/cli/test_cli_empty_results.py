@@ -31,7 +31,7 @@ def test_a_device_capture_at_a_shorter_shutter_is_scaled_to_the_rig_exposure(tmp
     A 50 W laser makes the signal stand above the noise of 20 frames, so the two data sets compare."""
     from dataclasses import replace
 
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     text = RIG.read_text().replace("optical_power_w = 0.75", "optical_power_w = 50.0").replace(
         '"../correlation/', f'"{RIG.parent.parent / "correlation"}/')

@@ -174,7 +174,7 @@ def test_flat_list_capture_imports_as_one_row(tmp_path):
     np.testing.assert_array_equal(back.sensor_points, grid_points())
     np.testing.assert_allclose(back.H.sum(axis=0), read_tal(src).H.sum(axis=0), rtol=1e-5)
     # reconstruct leaves a list's points unbinned (consecutive indices need not be neighbours)
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     assert load_problem(out, None, ReconstructSettings(voxel_size_m=0.2)).info["pixel_bin"] == 1
     assert load_problem(out, None, ReconstructSettings(voxel_size_m=0.2, pixel_bin=2)).info["pixel_bin"] == 2
@@ -254,8 +254,8 @@ def test_import_of_a_validation_file_with_truth(tmp_path):
     coverage = store.array("truth/coverage")
     assert np.all(coverage[np.isfinite(depth)] > 0) and coverage.max() == 1.0
     # evaluate reads the stored maps on the grid reconstruct builds from the store's rig
+    from nlospipe.reconstruction.problem import rig_of
     from nlospipe.stages.evaluate import truth_for
-    from nlospipe.stages.reconstruct import rig_of
 
     stored = truth_for(store, volume_grid(rig_of(store)))
     np.testing.assert_array_equal(stored["depth_m"], depth)

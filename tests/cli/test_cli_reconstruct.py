@@ -157,7 +157,7 @@ def test_the_memory_limit_counts_what_the_chosen_solver_holds(stores):
     transpose) and ADMM 2.5 (P^T and the one-pass power method's indices), so a limit between the
     two builds for one and is refused for the other."""
     from nlospipe.errors import NlosError
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     folder, paths = stores
     matrix_gb = load_problem(paths["transient"], None, ReconstructSettings(solver="nnls")).info["operator"][
@@ -168,8 +168,8 @@ def test_the_memory_limit_counts_what_the_chosen_solver_holds(stores):
     assert problem.info["operator"]["nnz"] > 0
     # and the solve indeed never forms P's transpose
     from nlospipe.forward.operator import SparseTransport
+    from nlospipe.reconstruction.problem import solve_problem
     from nlospipe.solvers.linop import Compose
-    from nlospipe.stages.reconstruct import solve_problem
 
     ops = problem.data_op._folded()[0] if isinstance(problem.data_op, Compose) else [problem.data_op]
     (transport,) = [op for op in ops if isinstance(op, SparseTransport)]
@@ -351,8 +351,8 @@ def _edited_transient(source_path, path, edit):
 def _depth_maps_agree(a, b, settings, overlap=1.0):
     """The two problems' volumes detect the same columns (at least ``overlap`` of their union in
     common) at the same depths (within 1 cm where both detect)."""
+    from nlospipe.reconstruction.problem import solve_problem
     from nlospipe.reconstruction.surface import surface_maps
-    from nlospipe.stages.reconstruct import solve_problem
 
     maps = [surface_maps(solve_problem(p, settings)[1].volume, p.grid, 0.1) for p in (a, b)]
     assert maps[0].detected.any()
@@ -368,7 +368,7 @@ def test_a_hot_sample_is_left_out_of_the_fit(stores, tmp_path):
     clean transient. Before, the support followed it and the volume came out empty."""
     from dataclasses import replace
 
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     folder, paths = stores
 
@@ -395,7 +395,7 @@ def test_scattered_nan_samples_are_left_out_one_by_one(stores, tmp_path):
     mostly NaN is still left out whole."""
     from dataclasses import replace
 
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     folder, paths = stores
     rng = np.random.default_rng(3)
@@ -421,7 +421,7 @@ def test_a_constant_background_is_measured_and_subtracted(stores, tmp_path):
     data support kept every voxel and the solve fitted the floor (on boards: 0.29 recall, 26 s)."""
     from dataclasses import replace
 
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     folder, paths = stores
     floored = _edited_transient(paths["transient"], tmp_path / "floor.zarr",
@@ -495,7 +495,7 @@ def test_masked_pixels_of_a_transient_are_left_out(stores, tmp_path):
     mask = np.zeros(n, bool)
     mask[: n // 2] = True
     group.create_array("masked", data=mask)
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     problem = load_problem(copy, None, ReconstructSettings())
     assert problem.info["masked_pixels"] == n // 2
@@ -515,7 +515,7 @@ def test_model_options_reach_the_volume_record(stores):
 
 def test_time_model_of_a_prefactored_transient(stores):
     """auto uses the i-step's stored time response; blur and none on request; errors name the problem."""
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     folder, paths = stores
     prefactored = folder / "prefactored.zarr"
@@ -558,7 +558,7 @@ def test_time_model_of_a_prefactored_transient(stores):
 def test_weighted_prefactored_problem_is_the_whitened_joint_one(stores, rel_lambda):
     """With Tikhonov's R and the metric (N + A A^T / delta)^+, ||L (A P v - i)|| is the whitened
     joint ||W (C P v - h)|| times sqrt(delta), for every v and whatever lambda the i-step used."""
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     folder, paths = stores
     prefactored = folder / f"prefactored-{rel_lambda}.zarr"
@@ -630,8 +630,8 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     from dataclasses import replace
 
     from nlospipe.progress import QuietProgress
+    from nlospipe.reconstruction.problem import FACET_BYTES_PER_NNZ, ReconstructSettings, load_problem, solve_problem
     from nlospipe.solvers.nnls import NNLSSettings
-    from nlospipe.stages.reconstruct import FACET_BYTES_PER_NNZ, ReconstructSettings, load_problem, solve_problem
 
     class NoteCollector(QuietProgress):
         def __init__(self, notes):

@@ -110,7 +110,7 @@ def test_on_with_a_setting_that_rules_it_out_is_refused_before_any_work():
     """--orientation on with the procedural operator, the Gaussian kernel or coarse-to-fine is
     refused by the settings themselves (it was found after the first solve, about 10 s in)."""
     from nlospipe.errors import SettingsError
-    from nlospipe.stages.reconstruct import ReconstructSettings
+    from nlospipe.reconstruction.problem import ReconstructSettings
 
     for changes, named in (({"operator": "procedural"}, "--operator procedural"),
                            ({"kernel": "gaussian"}, "--kernel gaussian"), ({"coarse_factor": 2}, "coarse-to-fine")):

@@ -315,10 +315,10 @@ def test_an_all_zero_sweep_is_refused(stores, small_rig, tmp_path):
 
 
 def test_reconstruct_and_prefactor_pair_a_capture_alike(stores, small_rig, tmp_path):
-    """One loader (stages/inputs.py): reconstruct takes the calibrated wall map as prefactor does,
+    """One loader (reconstruction/inputs.py): reconstruct takes the calibrated wall map as prefactor does,
     and refuses a calibration whose phases differ from the capture's, as prefactor does."""
-    from nlospipe.stages.inputs import read_capture_inputs
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.inputs import read_capture_inputs
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 
     files = write_target_images(small_rig, tmp_path / "target", TargetImageSettings(rows=4, cols=5, fill=0.7))
     calibrate(stores["sweep"], tmp_path / "calib.zarr", small_rig, geometry_path=files["geometry"])

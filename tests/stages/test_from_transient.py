@@ -117,7 +117,7 @@ def test_the_capture_of_a_transient_has_its_rig_pixels_truth_and_wall_map(tmp_pa
 
 def test_reconstruct_uses_the_capture_wall_map_not_the_pinhole(tmp_path, small_rig, exact_transient):
     """Moving the transient's wall samples moves the patches reconstruct models."""
-    from nlospipe.stages.reconstruct import ReconstructSettings, load_problem
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
     from nlospipe.stages.simulate import write_true_calibration
 
     t = open_store(exact_transient, "transient")

@@ -8,13 +8,13 @@ import re
 import pytest
 
 from nlospipe.errors import SettingsError
+from nlospipe.reconstruction.problem import ReconstructSettings
 from nlospipe.solvers.admm import ADMMSettings
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings
 from nlospipe.solvers.nnls import NNLSSettings
 from nlospipe.stages.calibrate import CalibrateSettings
 from nlospipe.stages.capture import CaptureSettings
 from nlospipe.stages.prefactor import PrefactorSettings
-from nlospipe.stages.reconstruct import ReconstructSettings
 from nlospipe.stages.simulate import SceneSettings
 from nlospipe.stages.target_images import TargetImageSettings
 

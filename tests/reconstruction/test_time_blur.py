@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from nlospipe.forward.pmd import CorrelationLinop
+from nlospipe.reconstruction.problem import time_blur_matrix
 from nlospipe.solvers.linop import dot_test
-from nlospipe.stages.reconstruct import time_blur_matrix
 
 
 def test_blur_conserves_mass_and_has_the_asked_width():
