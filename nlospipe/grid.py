@@ -73,3 +73,9 @@ class VoxelGrid:
         z, y, x = np.meshgrid(oz + dz * np.arange(nz), oy + dy * np.arange(ny), ox + dx * np.arange(nx),
                               indexing="ij")
         return np.stack([x, y, z], axis=-1)
+
+
+def same_columns(a: VoxelGrid, b: VoxelGrid) -> bool:
+    """Whether two grids have the same (y, x) columns (their depth sampling may differ)."""
+    return (a.shape[1:] == b.shape[1:] and np.allclose(a.origin[:2], b.origin[:2], atol=1e-9)
+            and np.allclose(a.voxel_size[:2], b.voxel_size[:2], atol=1e-12))

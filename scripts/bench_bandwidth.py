@@ -12,7 +12,8 @@ import argparse
 import json
 from pathlib import Path
 
-from nlospipe.stages.bench import bandwidth_lines, machine_description, measure_bandwidth
+from nlospipe.machine import machine_description
+from nlospipe.stages.bench import bandwidth_lines, measure_bandwidth
 
 
 def main() -> None:

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from nlospipe.grid import VoxelGrid
+from nlospipe.reconstruction.metrics import GOOD_DEPTH_M
 from nlospipe.reconstruction.surface import surface_maps, volume_detection
-from nlospipe.stages.evaluate import GOOD_DEPTH_M, truth_for
+from nlospipe.scenes.stored_truth import truth_for
 from nlospipe.stores.store import open_store
 
 EXPERIMENTS = {

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-import math
 from pathlib import Path
 
 import typer
@@ -92,10 +91,13 @@ RELATIVE_HELP = ("relative detection threshold: a column is detected when its pe
 
 
 def check_detection(threshold: float | None, relative: float | None) -> None:
-    """Refuse a detection threshold ``--threshold`` below 0 or not finite, and ``--relative`` outside (0, 1]."""
+    """:func:`nlospipe.reconstruction.surface.check_detection` (which the stages also run), before any
+    store is opened, with the flags in its message."""
     from nlospipe.errors import SettingsError
+    from nlospipe.reconstruction.surface import check_detection as check
 
-    if threshold is not None and not (math.isfinite(threshold) and threshold >= 0):
-        raise SettingsError(f"--threshold must be a number >= 0, got {threshold}")
-    if relative is not None and not (0 < relative <= 1):
-        raise SettingsError(f"--relative must be in (0, 1], got {relative}")
+    try:
+        check(threshold, relative)
+    except SettingsError as exc:
+        raise SettingsError(with_flag_names(str(exc), {"threshold": "--threshold", "relative": "--relative"},
+                                            leading_only=True)) from None

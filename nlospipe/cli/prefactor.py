@@ -32,7 +32,9 @@ def prefactor(
     tikhonov_rule: str = typer.Option("gcv", "--tikhonov-rule", help="tikhonov: gcv or discrepancy"),
     kaiser_beta: float = typer.Option(6.0, "--kaiser-beta", help="lin2014: Kaiser window beta"),
     geometry: str = typer.Option("auto", "--geometry",
-                                 help="wall points from the calibration (auto: when it has them) or the rig"),
+                                 help="wall points from the calibration's calibrated map (auto: when it has one; "
+                                      "calibration: required), else the capture's own map or the rig's (rig: never "
+                                      "the calibration's)"),
     no_verify: bool = typer.Option(False, "--no-verify", metavar="", help=NO_VERIFY_HELP),
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help=OVERWRITE_HELP),
 ):

@@ -7,7 +7,15 @@ from typing import Optional
 
 import typer
 
-from nlospipe.cli.common import NO_VERIFY_HELP, OUTPUT_HELP, OVERWRITE_HELP, RIG_HELP, load_rig_option, user_errors
+from nlospipe.cli.common import (
+    NO_VERIFY_HELP,
+    OUTPUT_HELP,
+    OVERWRITE_HELP,
+    RIG_HELP,
+    load_rig_option,
+    user_errors,
+    with_flag_names,
+)
 
 app = typer.Typer(help="Simulate PMD captures of hidden scenes on a rig (no hardware needed).",
                   no_args_is_help=True)
@@ -20,7 +28,6 @@ SAMPLES_HELP = "surface samples per voxel edge (sub-voxel sampling of the contin
 
 
 def _scene_settings(scene, frames, seed, ambient, samples_per_voxel):
-    from nlospipe.cli.common import with_flag_names
     from nlospipe.errors import SettingsError
     from nlospipe.stages.simulate import SceneSettings
 
@@ -64,8 +71,11 @@ def capture(
         if scene is not None or samples_per_voxel is not None:
             raise SettingsError("--from-transient measures a transient store: do not pass --scene or "
                                 "--samples-per-voxel with it")
-        path = write_capture_from_transient(load_rig_option(rig), from_transient, frames, seed, output, ambient,
-                                            signal_electrons, overwrite, RichProgress())
+        try:
+            path = write_capture_from_transient(load_rig_option(rig), from_transient, frames, seed, output, ambient,
+                                                signal_electrons, overwrite, RichProgress())
+        except SettingsError as exc:
+            raise SettingsError(with_flag_names(str(exc), {"frames": "--frames"}, leading_only=True)) from None
         console.print(f"wrote capture store {path} (light of {from_transient}); calibrate it with --rig {path}")
         return
     if signal_electrons is not None:
@@ -97,9 +107,11 @@ def calibration(
     from nlospipe.errors import SettingsError
     from nlospipe.stages.simulate import write_calibration_capture
 
-    if frames < 1:
-        raise SettingsError("--frames must be at least 1")
-    path = write_calibration_capture(load_rig_option(rig), frames, seed, output, ambient, overwrite, RichProgress())
+    try:
+        path = write_calibration_capture(load_rig_option(rig), frames, seed, output, ambient, overwrite,
+                                         RichProgress())
+    except SettingsError as exc:
+        raise SettingsError(with_flag_names(str(exc), {"frames": "--frames"}, leading_only=True)) from None
     console.print(f"wrote calibration_capture store {path}")
 
 
@@ -154,7 +166,6 @@ def target(
     overwrite: bool = typer.Option(False, "--overwrite", metavar="", help="write into a non-empty folder"),
 ):
     """Synthetic images of a dot-grid target on the wall (and the laser spot) for calibrate --geometry."""
-    from nlospipe.cli.common import with_flag_names
     from nlospipe.cli.display import console
     from nlospipe.errors import SettingsError
     from nlospipe.stages.target_images import TargetImageSettings, write_target_images

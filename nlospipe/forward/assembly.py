@@ -47,10 +47,12 @@ class Support:
         step = float(time_ns[1] - time_ns[0])
         return (time_ns < self.first_ns - step - margin_ns) | (time_ns > self.last_ns + step + margin_ns)
 
+
 EARLY_REFUSAL_FACTOR = 2.0
 """The early estimate (:func:`early_operator_gb`) refuses only above this many times ``--max-memory``:
 pruning and cropping may remove part of the bound (on the paper rig at 5 cm the bound was 0.50 GB
 and the estimate after support 0.50 GB; the factor leaves room for rigs that prune more)."""
+
 
 def early_operator_gb(patches: int, voxels: int, time_step_ns: float, kernel: str, pulse_fwhm_ns: float) -> float:
     """Upper estimate (GB) of the sparse ``P`` and its transpose before the support pass, which costs
@@ -62,6 +64,7 @@ def early_operator_gb(patches: int, voxels: int, time_step_ns: float, kernel: st
     else:
         taps = int(np.floor(6.0 * pulse_fwhm_ns / 2.3548 / time_step_ns)) + 2
     return 2.0 * patches * voxels * taps * 8 / 1e9
+
 
 def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray, crop_time: bool = True,
             prune: float = 0.0, margin_ns: float = 0.0, pairs_per_chunk: int = 1 << 22,
@@ -112,6 +115,7 @@ def support(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray
         active = keep.reshape(grid.shape) if pruned else None
     return Support(bins, active, pruned, t_min / C_LIGHT_M_PER_NS, t_max / C_LIGHT_M_PER_NS)
 
+
 def transport_geometry(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns: np.ndarray,
                        kernel: str = "linear", active: np.ndarray | None = None) -> TransportGeometry:
     """The :class:`TransportGeometry` of ``P`` for these patches, grid and time bins."""
@@ -126,6 +130,7 @@ def transport_geometry(rig: Rig, patches: WallPatches, grid: VoxelGrid, time_ns:
         laser_spot=np.asarray(s.laser.spot, float), laser_normal=laser_spot_normal(rig),
         grid=grid, bins=TimeBins(float(time_ns[0]), step, len(time_ns)), active=active, kernel=kernel,
         pulse_fwhm_ns=s.laser.pulse_fwhm_ns if kernel == "gaussian" else None, scale=signal_constant(rig))
+
 
 def column_norms(op, probes: int = 16, seed: int = 0, row_weights: np.ndarray | None = None) -> np.ndarray:
     """``||W P e_j||`` for every voxel ``j`` (volume shape), ``W = diag(row_weights)`` (the output's

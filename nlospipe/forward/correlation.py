@@ -31,6 +31,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 
 from nlospipe.errors import SettingsError
+from nlospipe.forward.taps import TapModel
 
 FWHM_PER_SIGMA = 2.0 * np.sqrt(2.0 * np.log(2.0))
 
@@ -124,6 +125,10 @@ class MeasuredCorrelation(CorrelationModel):
         return np.nan_to_num(values, nan=0.0)
 
 
+OVERSAMPLE = 10
+"""Fine sub-bins per rig time bin (0.033 ns, 1 cm of path, on the paper rig) where C is binned."""
+
+
 def correlation_for_rig(rig) -> CorrelationModel:
     """The simulator's correlation model named by ``rig.settings.pmd.correlation``."""
     pmd = rig.settings.pmd
@@ -134,3 +139,10 @@ def correlation_for_rig(rig) -> CorrelationModel:
         raise SettingsError("pmd.phases_deg must be [0, 90] with correlation = 'measured'")
     return MeasuredCorrelation.from_file(rig.resolve(pmd.correlation_file), pmd.frequencies_mhz,
                                          peak=rig.settings.sensor.demodulation_contrast)
+
+
+def true_correlation_matrix(rig) -> np.ndarray:
+    """The exact binned ``C`` (M, T) in DN per electron: bin means of ``c_m`` over the rig's bins / gain."""
+    pmd = rig.settings.pmd
+    taps = TapModel.from_sensor(rig.settings.sensor)
+    return correlation_for_rig(rig).binned(pmd.time_ns, pmd.time_step_ns, OVERSAMPLE) / taps.gain_e_per_dn

@@ -53,6 +53,7 @@ class WallPatches:
         means[counts == 0] = 0.0
         return means.reshape((self.count,) + data.shape[1:]), counts
 
+
 def capture_wall_map(rig: Rig, capture) -> WallMap:
     """The wall map a capture store was measured through: its own ``wall_points`` / ``wall_normals``
     (height, width, 3) where it holds them (a capture of a transient store, ``simulate capture
@@ -68,6 +69,7 @@ def capture_wall_map(rig: Rig, capture) -> WallMap:
     valid = valid_pixel_mask(rig) & np.isfinite(points).all(axis=-1) & np.isfinite(normals).all(axis=-1)
     return WallMap(points, normals, valid)
 
+
 def pixel_footprint_m(rig: Rig, wall: WallMap | None = None) -> float:
     """Median distance between horizontally neighbouring pixels' wall points (of ``wall``, default the
     rig's wall map), metres."""
@@ -79,15 +81,18 @@ def pixel_footprint_m(rig: Rig, wall: WallMap | None = None) -> float:
             return float(np.median(steps))
     raise NlosError("the wall map has no two neighbouring pixels with wall points; pass --pixel-bin")
 
+
 def largest_bin(rig: Rig) -> int:
     """The largest patch side (pixels) that leaves more than one patch along the camera's longer side."""
     camera = rig.settings.camera
     return max(1, max(camera.width_px, camera.height_px) // 2)
 
+
 def auto_bin(rig: Rig, voxel_size_m: float, wall: WallMap | None = None) -> int:
     """Largest patch side (pixels) whose wall patch is at most one voxel wide (at least 1, at most
     :func:`largest_bin`: a small grid of wall points is not binned into a single patch)."""
     return min(largest_bin(rig), max(1, int(np.floor(voxel_size_m / pixel_footprint_m(rig, wall)))))
+
 
 def wall_patches(rig: Rig, pixel_index: np.ndarray, wall_points: np.ndarray, wall_normals: np.ndarray,
                  bin_px: int) -> WallPatches:
@@ -111,9 +116,11 @@ def wall_patches(rig: Rig, pixel_index: np.ndarray, wall_points: np.ndarray, wal
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     return WallPatches(label.astype(np.int64), points, normals, bin_px)
 
+
 def pixel_gain(rig: Rig, pixel_index: np.ndarray) -> np.ndarray:
     """The known per-pixel gain (cos^4 fall-off) of the valid pixels, (N,)."""
     return vignetting(rig)[pixel_index[:, 0], pixel_index[:, 1]]
+
 
 def valid_pixels(rig: Rig, wall: WallMap | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Row/column (N, 2), wall points (N, 3) and normals (N, 3) of the valid pixels of ``wall``

@@ -24,6 +24,7 @@ reads 1.26-1.29 (``simulate capture --scene empty``, 10 frames, small and paper 
 pure white noise), the small rig's letters at 0.192 of its exposure 1.9, at full exposure 5.4,
 the paper rig's letters 7.6."""
 
+
 def signal_warning(measurements: np.ndarray, variance: np.ndarray | None, frames, label: str) -> str | None:
     """A warning when a capture's ``measurements`` (N, M) DN hold no signal: all zero, or (with the
     store's one-frame ``variance`` and ``frames``) a mean ``(h / sigma)^2`` below :data:`NOISE_ONLY_Z2`."""
@@ -93,16 +94,32 @@ def calibrated_wall_map(rig: Rig, calibration) -> WallMap | None:
     return WallMap(points, normals, valid)
 
 
+def capture_geometry(rig: Rig, capture, calibration, geometry: str = "auto") -> tuple[WallMap, str]:
+    """The wall map a capture's pixels are seen through, and whose it is (``calibration``,
+    ``capture`` or ``rig``): with ``auto`` the calibration's calibrated map wins where it holds one;
+    ``calibration`` requires it; otherwise (``auto`` without one, or ``rig``) the capture's own
+    measured map where it has one (a capture of a transient store), else the rig's nominal map."""
+    if geometry not in GEOMETRIES:
+        raise SettingsError(f"geometry must be one of {', '.join(GEOMETRIES)}, got {geometry!r}")
+    if geometry in ("auto", "calibration"):
+        wall = calibrated_wall_map(rig, calibration)
+        if wall is not None:
+            return wall, "calibration"
+        if geometry == "calibration":
+            raise NlosError(f"the calibration {str(calibration.path)!r} holds no wall geometry (calibrate with "
+                            f"--geometry)")
+    if capture.has("wall_points"):
+        return capture_wall_map(rig, capture), "capture"
+    return wall_map(rig), "rig"
+
+
 def read_capture_inputs(capture, calibration, geometry: str = "auto") -> CaptureInputs:
     """Check that ``capture`` and ``calibration`` (open stores) belong together and gather what the
     stages need. Checks, each refused with a message naming the stores: the same rig
     (:func:`nlospipe.rig.compare.check_same_rig`), the same frequencies and phases, a correlation
-    matrix of shape (frequencies x phases, time bins), finite and not all zero. Geometry: with
-    ``auto`` the calibration's wall map wins where it has one, then the capture's own, then the
-    rig's; ``calibration`` requires the calibration's; ``rig`` takes the rig file's. Every valid
-    pixel of the capture must have a wall point in the map used."""
-    if geometry not in GEOMETRIES:
-        raise SettingsError(f"geometry must be one of {', '.join(GEOMETRIES)}, got {geometry!r}")
+    matrix of shape (frequencies x phases, time bins), finite and not all zero. Geometry:
+    :func:`capture_geometry`. Every valid pixel of the capture must have a wall point in the map
+    used (``reconstruct`` used to drop such pixels silently; ``prefactor`` refused them)."""
     check_same_rig(capture.rig, calibration.rig, f"the capture {str(capture.path)!r}",
                    f"the calibration {str(calibration.path)!r}", SAME_RIG_HINT)
     freqs, cal_freqs = capture.array("frequencies_mhz"), calibration.array("frequencies_mhz")
@@ -123,19 +140,7 @@ def read_capture_inputs(capture, calibration, geometry: str = "auto") -> Capture
     if not np.all(np.isfinite(correlation)):
         raise NlosError(f"the calibration {str(calibration.path)!r} has non-finite values in its correlation matrix")
     rig = rig_from_dict(capture.rig)
-    wall, source = None, "rig"
-    if geometry in ("auto", "calibration"):
-        wall = calibrated_wall_map(rig, calibration)
-        if wall is not None:
-            source = "calibration"
-        elif geometry == "calibration":
-            raise NlosError(f"the calibration {str(calibration.path)!r} holds no wall geometry (calibrate with "
-                            f"--geometry)")
-    if wall is None:
-        if geometry == "auto" and capture.has("wall_points"):
-            wall, source = capture_wall_map(rig, capture), "capture"
-        else:
-            wall = wall_map(rig)
+    wall, source = capture_geometry(rig, capture, calibration, geometry)
     rows, cols = np.nonzero(capture.array("valid"))
     points, normals = wall.points[rows, cols], wall.normals[rows, cols]
     if not (np.isfinite(points).all() and np.isfinite(normals).all()):

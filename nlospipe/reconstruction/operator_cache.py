@@ -40,7 +40,6 @@ CACHE_ENV = "NLOSPIPE_CACHE"
 """Environment variable naming the operator cache folder."""
 
 
-
 def user_cache_dir() -> Path:
     """``$XDG_CACHE_HOME/nlospipe/operators``, default ``~/.cache/nlospipe/operators``."""
     base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
@@ -234,9 +233,11 @@ def _load_cached(path: Path, geom: TransportGeometry):
                            shape=(geom.n_pixels * geom.n_bins, geom.grid.size))
     return SparseTransport(matrix, oshape=geom.oshape, ishape=geom.ishape)
 
+
 ONE_PASS_MEMORY_FACTOR = 0.5
 """Memory of the one-pass gradient kernel (:mod:`nlospipe.forward.gradient_kernel`) over the CSR
 matrix's own 8 bytes a non-zero: its renumbered column indices, 2 or 4 bytes, counted at 4."""
+
 
 def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Path | None = None,
                    max_memory_gb: float = 8.0, progress=QUIET, transpose: bool = True, one_pass: bool = False):
@@ -276,6 +277,7 @@ def build_operator(geom: TransportGeometry, form: str = "sparse", cache_dir: Pat
         return _build(geom, None, info, progress)
     with building(cache, progress):     # one builder per operator; the others wait and reuse it
         return _build(geom, cache, info, progress)
+
 
 def _build(geom: TransportGeometry, cache: Path | None, info: dict, progress):
     """Load ``P`` from ``cache`` if it holds this geometry's, else build it (and cache it)."""

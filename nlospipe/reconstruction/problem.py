@@ -26,14 +26,13 @@ from nlospipe.forward.pmd import measurement_operator
 from nlospipe.forward.wall_patches import (
     WallPatches,
     auto_bin,
-    capture_wall_map,
     pixel_gain,
     wall_patches,
 )
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
 from nlospipe.progress import QUIET
 from nlospipe.reconstruction import data_support, noise_weights, operator_cache, orientation, refine
-from nlospipe.reconstruction.inputs import read_capture_inputs, signal_warning
+from nlospipe.reconstruction.inputs import capture_geometry, read_capture_inputs, signal_warning
 from nlospipe.reconstruction.operator_cache import build_operator
 from nlospipe.reconstruction.refine import Refinement
 from nlospipe.reconstruction.surface import DEFAULT_RELATIVE, detection_threshold
@@ -630,7 +629,9 @@ def coarse_to_fine(input_path: str | Path, calibration_path: str | Path | None, 
     if factor == 1:
         return None
     coarse_edge = factor * fine.voxel_size[0]
-    wall = capture_wall_map(rig, source) if source.kind == "capture" else None
+    wall = None  # the wall the fine solve will see, so that both solves bin the same patches
+    if source.kind == "capture" and calibration_path is not None:
+        wall = capture_geometry(rig, source, open_store(calibration_path, "calibration"))[0]
     pixel_bin = resolve_pixel_bin(settings, source, rig, fine.voxel_size[0], wall)
     coarse_settings = replace(settings, pixel_bin=pixel_bin, coarse_factor=1, depth_substeps=1, solver="admm")
     # a derived edge, not the user's: it may pass the 1 m that voxel_size_m allows (8 x 20 cm), as it always could

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nlospipe.errors import SettingsError
 from nlospipe.grid import VoxelGrid
 
 DEFAULT_THRESHOLD = 0.1
@@ -60,6 +61,16 @@ def volume_detection(store, threshold: float | None = None,
     if relative is not None:
         return None, relative
     return default_detection(bool(store.metadata.get("calibrated_units", True)))
+
+
+def check_detection(threshold: float | None, relative: float | None) -> None:
+    """Refuse an absolute ``threshold`` that is negative or not finite, and a ``relative`` one
+    outside (0, 1] (each message starts with the argument's name)."""
+    if threshold is not None and not (isinstance(threshold, (int, float)) and math.isfinite(threshold)
+                                      and threshold >= 0):
+        raise SettingsError(f"threshold: must be a number >= 0, got {threshold}")
+    if relative is not None and not (isinstance(relative, (int, float)) and 0 < relative <= 1):
+        raise SettingsError(f"relative: must be in (0, 1], got {relative}")
 
 
 def detection_threshold(confidence: np.ndarray, threshold: float | None = None,

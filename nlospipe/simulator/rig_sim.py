@@ -14,7 +14,7 @@ import numpy as np
 
 from nlospipe import streams
 from nlospipe.errors import SettingsError
-from nlospipe.forward.correlation import correlation_for_rig
+from nlospipe.forward.correlation import OVERSAMPLE, correlation_for_rig
 from nlospipe.forward.radiometry import ambient_electrons, signal_constant, vignetting
 from nlospipe.forward.taps import TapModel
 from nlospipe.rig.calibration_patch import calibration_patch
@@ -25,9 +25,6 @@ from nlospipe.scenes.surfaces import SurfaceSamples
 from nlospipe.scenes.truth import ground_truth
 from nlospipe.simulator.noise import read_out
 from nlospipe.simulator.render import FineBins, RenderGeometry, render
-
-OVERSAMPLE = 10
-"""Fine sub-bins per rig time bin (0.033 ns, 1 cm of path, on the paper rig)."""
 
 CALIBRATION_PATCH_PX = 8
 """Side of the square pixel region, at the image centre, that the calibration averages."""
@@ -106,7 +103,7 @@ def add_noise(rig: Rig, rendered: RenderedScene, frames: int, seed: int,
               frequency_indices=None, progress=None) -> SimulatedCapture:
     """Draw the noisy, averaged PMD measurements of a rendered scene, frequency by frequency."""
     if frames < 1:
-        raise SettingsError("frames must be at least 1")
+        raise SettingsError(f"frames: {frames} is out of range (must be >= 1)")
     pmd = rig.settings.pmd
     cam = rig.settings.camera
     n_freq, n_phase = len(pmd.frequencies_mhz), len(pmd.phases_deg)
@@ -161,7 +158,7 @@ def simulate_calibration(rig: Rig, frames: int, seed: int = 0, ambient: bool = T
     calibration subtracts from ``intensity`` to get the signal electrons.
     """
     if frames < 1:
-        raise SettingsError("frames must be at least 1")
+        raise SettingsError(f"frames: {frames} is out of range (must be >= 1)")
     s = rig.settings
     patch = calibration_patch(rig, patch_px)
     (r0, r1), (c0, c1) = patch.rows, patch.cols
@@ -191,10 +188,3 @@ def simulate_calibration(rig: Rig, frames: int, seed: int = 0, ambient: bool = T
     return SimulatedCalibration(out[0].reshape(shape), out[1].reshape(shape), out[2].reshape(shape), delays_ns,
                                 direct_centre_ns, (r0, r1, c0, c1), float(signal_e.mean()),
                                 dark.mean(axis=0).reshape(n_freq, n_phase))
-
-
-def true_correlation_matrix(rig: Rig) -> np.ndarray:
-    """The exact binned ``C`` (M, T) in DN per electron: bin means of ``c_m`` over the rig's bins / gain."""
-    pmd = rig.settings.pmd
-    taps = TapModel.from_sensor(rig.settings.sensor)
-    return correlation_for_rig(rig).binned(pmd.time_ns, pmd.time_step_ns, OVERSAMPLE) / taps.gain_e_per_dn

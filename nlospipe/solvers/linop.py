@@ -108,12 +108,27 @@ class Linop:
         return Sum([self, other])
 
     def __mul__(self, scale: float) -> "Linop":
-        return Compose([Multiply(self.oshape, scale, self.dtype), self])
+        return Scaled(self, scale)
 
     __rmul__ = __mul__
 
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.oshape} <- {self.ishape} {self.dtype}>"
+
+
+class Scaled(Linop):
+    """``s A`` for a real scalar ``s``: ``s (A x)`` forward and ``s (A^H y)`` adjoint, so each
+    direction rounds as the operator's own output times ``s`` (``A * s`` and ``s * A``)."""
+
+    def __init__(self, op: Linop, scale: float):
+        super().__init__(op.oshape, op.ishape, op.dtype)
+        self.op, self.scale = op, np.asarray(scale, dtype=op.dtype)
+
+    def _forward(self, x):
+        return self.op.forward(x) * self.scale
+
+    def _adjoint(self, y):
+        return self.op.adjoint(y) * self.scale
 
 
 class Adjoint(Linop):

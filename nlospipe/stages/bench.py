@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import platform
 import resource
 import time
 from dataclasses import asdict, dataclass, field
@@ -37,7 +36,9 @@ from pathlib import Path
 import numpy as np
 
 from nlospipe.errors import SettingsError, default_sigterm
+from nlospipe.machine import machine_description
 from nlospipe.progress import QUIET
+from nlospipe.reconstruction.backprojection import filtered_backprojection
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -85,21 +86,13 @@ def preset(name: str, voxel_size_m: float | None, pixel_bin: int, rig):
     raise SettingsError(f"unknown preset {name!r}; choose full, c2f, precond or fast")
 
 
-def filtered_backprojection(data_op, data: np.ndarray) -> np.ndarray:
-    """Velten et al. 2012 style FBP: back-project (``A^T b``), then a discrete Laplacian along depth
-    (``-d^2/dz^2``, edges replicated), negative values set to zero."""
-    back = data_op.adjoint(data).astype(np.float64)
-    padded = np.concatenate([back[:1], back, back[-1:]], axis=0)
-    filtered = 2 * back - padded[:-2] - padded[2:]
-    return np.maximum(filtered, 0.0).astype(np.float32)
-
-
 def _run_config(args) -> dict:
     """Child process: one configuration on one capture; returns timings, memory, operator size, metrics."""
     config, capture, calibration, out_dir, voxel, pixel_bin = args
+    from nlospipe.reconstruction.metrics import compare
     from nlospipe.reconstruction.problem import coarse_to_fine, load_problem, rig_of
+    from nlospipe.scenes.stored_truth import truth_for
     from nlospipe.solvers.admm import solve_irl1
-    from nlospipe.stages.evaluate import compare, truth_for
     from nlospipe.stores.store import open_store
 
     rig = rig_of(open_store(capture))
@@ -314,21 +307,6 @@ class BenchResult:
     bandwidth: dict = field(default_factory=dict)
     scaling: list[dict] = field(default_factory=list)
     simulate_s: dict = field(default_factory=dict)
-
-
-def machine_description() -> str:
-    import os
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    mem_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
-    return f"{cpu}, {os.cpu_count()} cores, {mem_gb:.0f} GiB RAM, Python {platform.python_version()}"
 
 
 def run_bench(workload: str, out_dir: str | Path, configs=CONFIGS, scenes=None, scaling: bool = False,

@@ -16,7 +16,7 @@ Files written into the output folder:
 ``volume.tif``           the same as an ImageJ hyperstack with the voxel size (Fiji)
 =======================  =================================================================
 
-The last two are :mod:`nlospipe.stages.volume_export`'s.
+The last two are :mod:`nlospipe.formats.volume_files`'s.
 
 Images are (y, x) with y up (row 0 at the top is the largest y), x to the right, as seen
 from the wall looking into the hidden volume.
@@ -36,7 +36,7 @@ import numpy as np
 
 from nlospipe.errors import OutputExistsError, StoreError
 from nlospipe.grid import VoxelGrid
-from nlospipe.reconstruction.surface import SurfaceMaps, surface_maps, volume_detection
+from nlospipe.reconstruction.surface import SurfaceMaps, check_detection, surface_maps, volume_detection
 from nlospipe.stores.file_set import write_file_set
 from nlospipe.stores.store import holds_store_record, open_store
 
@@ -90,6 +90,7 @@ def render(volume_path: str | Path, output_dir: str | Path, threshold: float | N
     """Write the figures of a volume store into ``output_dir`` (see the module docstring); detection
     with the absolute ``threshold`` or the ``relative`` one when given, else the volume's default
     (:func:`nlospipe.reconstruction.surface.volume_detection`). Returns the files and the maps."""
+    check_detection(threshold, relative)
     store = open_store(volume_path, "volume")
     grid = VoxelGrid.from_dict(store.metadata["grid"])
     out = Path(output_dir)
@@ -133,7 +134,7 @@ def _write_figures(store, volume_path, grid: VoxelGrid, out: Path, threshold: fl
             "albedo x coverage (unitless)" if calibrated else "albedo x coverage (the input's arbitrary units)",
             "albedo at the strongest peak", (0.0, max(top, 1e-6)))
     write_ply(out / "surface.ply", maps, grid)
-    from nlospipe.stages.volume_export import IMAGEJ_NAME, OME_ZARR_NAME, write_imagej_tiff, write_ome_zarr
+    from nlospipe.formats.volume_files import IMAGEJ_NAME, OME_ZARR_NAME, write_imagej_tiff, write_ome_zarr
 
     volume = store.array("volume")
     write_ome_zarr(volume, grid, out / OME_ZARR_NAME)

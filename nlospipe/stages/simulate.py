@@ -9,6 +9,7 @@ import numpy as np
 
 from nlospipe import strict
 from nlospipe.errors import NlosError, SettingsError
+from nlospipe.forward.correlation import true_correlation_matrix
 from nlospipe.forward.radiometry import ambient_electrons, signal_constant
 from nlospipe.forward.taps import TapModel
 from nlospipe.progress import QUIET
@@ -108,8 +109,8 @@ def write_capture_from_transient(sensor_rig: Rig, transient_path: str | Path, fr
     """
     from nlospipe.simulator import from_transient
 
-    if frames < 1:
-        raise SettingsError("--frames must be at least 1")
+    if not (isinstance(frames, int) and frames >= 1):
+        raise SettingsError(f"frames: {frames} is out of range (must be >= 1)")
     output = check_output_path(output, overwrite, [transient_path], kind="capture")
     source = open_store(transient_path, "transient")
     if not source.rig:
@@ -165,6 +166,8 @@ def write_capture_from_transient(sensor_rig: Rig, transient_path: str | Path, fr
 def write_calibration_capture(rig: Rig, frames: int, seed: int, output: str | Path, ambient: bool = True,
                               overwrite: bool = False, progress=QUIET) -> Path:
     """Simulate the calibration delay sweep and write a ``calibration_capture`` store."""
+    if not (isinstance(frames, int) and frames >= 1):  # before the output is touched
+        raise SettingsError(f"frames: {frames} is out of range (must be >= 1)")
     output = check_output_path(output, overwrite, kind="calibration_capture")
     with progress.task(f"delay sweep, {frames} frames", total=rig.settings.pmd.time_bins) as advance:
         cal = rig_sim.simulate_calibration(rig, frames, seed, ambient, progress=advance)
@@ -220,7 +223,7 @@ def write_true_calibration(rig: Rig, output: str | Path, overwrite: bool = False
     metadata = _rig_metadata(rig) | {"source": "simulator (exact)", "model": pmd.correlation}
     with create_store(output, "calibration", rig=rig.to_dict(), settings={"model": pmd.correlation},
                       metadata=metadata, overwrite=overwrite) as out:
-        out.put("correlation", rig_sim.true_correlation_matrix(rig))
+        out.put("correlation", true_correlation_matrix(rig))
         out.put("frequencies_mhz", pmd.frequencies_mhz)
         out.put("phases_deg", pmd.phases_deg)
         out.put("time_ns", pmd.time_ns)

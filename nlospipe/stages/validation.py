@@ -15,7 +15,7 @@ ground-truth depth and albedo map each (its README). For every scene this bench
    ``points``   ``default`` without the orientation pass (``--orientation off``: point voxels, one
                 solve; the fast path);
    ``fbp``      the baseline: filtered backprojection of the same data
-                (:func:`nlospipe.stages.bench.filtered_backprojection`) on the classic model: cubic
+                (:func:`nlospipe.reconstruction.backprojection.filtered_backprojection`) on the classic model: cubic
                 5 cm voxels, every voxel the geometry reaches (no depth substeps, no data support);
    ``pmd``      the joint path on this light transport: the render measured by the paper rig's PMD
                 sensor (``simulate capture --from-transient``, :data:`PMD_FRAMES` frames), a simulated
@@ -23,7 +23,7 @@ ground-truth depth and albedo map each (its README). For every scene this bench
                 ``reconstruct CAPTURE --calibration C`` with every setting at its default (``C P``);
 
 3. scores each volume as a user sees it: with the default detection
-   (:func:`nlospipe.stages.evaluate.compare`: ``recall_10cm`` over all occupied 5 cm columns,
+   (:func:`nlospipe.reconstruction.metrics.compare`: ``recall_10cm`` over all occupied 5 cm columns,
    ``false_positive_rate`` over the empty ones, the signed median depth error), and, for
    comparison with the peers' numbers in the validation README (scored at their best threshold),
    also at the oracle threshold that maximises ``recall_10cm - false_positive_rate``.
@@ -73,11 +73,11 @@ def validation_files(folder: str | Path | None, scenes=SCENES) -> dict[str, tupl
 
 
 def oracle_scores(volume: np.ndarray, grid, truth: dict, steps: int = 100) -> dict:
-    """``recall_10cm`` and ``false_positive_rate`` (:func:`nlospipe.stages.evaluate.compare`) at the
+    """``recall_10cm`` and ``false_positive_rate`` (:func:`nlospipe.reconstruction.metrics.compare`) at the
     absolute threshold, of ``steps`` levels between 0 and the largest column peak, that maximises
     their difference: the scoring of the peers in the validation README. ``truth`` as
-    :func:`nlospipe.stages.evaluate.truth_for` returns it."""
-    from nlospipe.stages.evaluate import compare
+    :func:`nlospipe.scenes.stored_truth.truth_for` returns it."""
+    from nlospipe.reconstruction.metrics import compare
 
     top = float(np.asarray(volume).max(axis=0).max())
     best = {"oracle_recall_10cm": 0.0, "oracle_false_positive_rate": 0.0, "oracle_threshold": top}
@@ -117,6 +117,8 @@ def prepare_pmd(transient: Path, folder: Path) -> tuple[Path, Path]:
 def _run_config(args) -> dict:
     """Child process: one configuration on one imported scene."""
     config, transient, calibration = args
+    from nlospipe.reconstruction.backprojection import filtered_backprojection
+    from nlospipe.reconstruction.metrics import compare
     from nlospipe.reconstruction.problem import (
         ReconstructSettings,
         choose_solver,
@@ -125,8 +127,7 @@ def _run_config(args) -> dict:
         solve_problem,
     )
     from nlospipe.reconstruction.surface import default_detection
-    from nlospipe.stages.bench import filtered_backprojection
-    from nlospipe.stages.evaluate import compare, truth_for
+    from nlospipe.scenes.stored_truth import truth_for
     from nlospipe.stores.store import open_store
 
     settings = ReconstructSettings()
@@ -174,7 +175,7 @@ class ValidationResult:
 def run_validation(out_dir: str | Path, configs=DEFAULT_CONFIGS, scenes=SCENES, folder: str | Path | None = None,
                    progress=QUIET) -> ValidationResult:
     """Import every scene (once) and run every configuration on it (module docstring)."""
-    from nlospipe.stages.bench import machine_description
+    from nlospipe.machine import machine_description
     from nlospipe.stages.interchange import import_tal
 
     unknown = [c for c in configs if c not in CONFIGS]

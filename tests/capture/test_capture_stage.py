@@ -8,8 +8,8 @@ from capture_helpers import InterruptAt, run
 
 from nlospipe.devices.errors import DeviceAbsentError, DeviceError, DeviceLimitError
 from nlospipe.devices.profiles import ModulationProfile
+from nlospipe.forward.taps import TapModel
 from nlospipe.rig.geometry import wall_map
-from nlospipe.simulator.noise import TapModel
 from nlospipe.stages.capture import (
     DATA_ARRAYS,
     CaptureInterrupted,

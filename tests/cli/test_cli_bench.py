@@ -8,8 +8,8 @@ import numpy as np
 from typer.testing import CliRunner
 
 from nlospipe.cli import app
+from nlospipe.reconstruction.backprojection import filtered_backprojection
 from nlospipe.solvers.linop import MatrixLinop
-from nlospipe.stages.bench import filtered_backprojection
 
 
 def test_bench_small_writes_table_json_and_plot(tmp_path):

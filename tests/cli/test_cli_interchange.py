@@ -255,7 +255,7 @@ def test_import_of_a_validation_file_with_truth(tmp_path):
     assert np.all(coverage[np.isfinite(depth)] > 0) and coverage.max() == 1.0
     # evaluate reads the stored maps on the grid reconstruct builds from the store's rig
     from nlospipe.reconstruction.problem import rig_of
-    from nlospipe.stages.evaluate import truth_for
+    from nlospipe.scenes.stored_truth import truth_for
 
     stored = truth_for(store, volume_grid(rig_of(store)))
     np.testing.assert_array_equal(stored["depth_m"], depth)
@@ -287,8 +287,8 @@ def test_evaluate_at_another_voxel_size_reads_the_imported_truth_file(tmp_path):
     (before: against a catalogue scene of the same name, silently); without that file, a clear
     error."""
     from nlospipe.grid import VoxelGrid
+    from nlospipe.scenes.truth_file import truth_on_grid
     from nlospipe.stages.evaluate import evaluate
-    from nlospipe.stages.interchange import truth_on_grid
 
     src, out, truth = tal_file(tmp_path / "a.hdf5"), tmp_path / "t.zarr", _truth_file(tmp_path / "truth.npz")
     assert import_tal(src, out, "--truth", truth).exit_code == 0

@@ -71,7 +71,6 @@ def test_reconstruct_render_evaluate_from_a_transient(stores):
         assert key in metrics
 
 
-
 def test_a_tilted_board_comes_out_at_the_right_depth(stores):
     """Noise-free data on the small rig (10 cm voxels): the board's columns within one voxel."""
     folder, paths = stores

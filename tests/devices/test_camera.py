@@ -113,7 +113,7 @@ def test_border_pixels_carry_junk_the_host_must_mask(make_bench, small_rig):
 
 def test_emulated_frames_have_the_simulators_mean_and_variance(make_bench, small_rig, small_rendered):
     """Sub-frame pairs reproduce the simulator's tap model: mean D and the per-frame variance of A - B."""
-    from nlospipe.simulator.noise import TapModel
+    from nlospipe.forward.taps import TapModel
 
     _, unit, camera = opened(make_bench)
     fi = 4

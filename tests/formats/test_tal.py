@@ -11,7 +11,8 @@ import pytest
 from nlospipe.errors import NlosError
 from nlospipe.formats.tal import TalCapture, read_tal, scene_name, write_tal
 from nlospipe.grid import C_LIGHT_M_PER_NS, VoxelGrid
-from nlospipe.stages.interchange import fit_plane, rebin, to_common_axis, to_tal_axis, truth_on_grid
+from nlospipe.scenes.truth_file import truth_on_grid
+from nlospipe.stages.interchange import fit_plane, rebin, to_common_axis, to_tal_axis
 
 VALIDATION = Path(__file__).resolve().parents[2].parent / "shared" / "validation"
 

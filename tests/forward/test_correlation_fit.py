@@ -7,8 +7,9 @@ import pytest
 
 from nlospipe.errors import NlosError
 from nlospipe.forward import correlation_fit as cf
+from nlospipe.forward.correlation import true_correlation_matrix
+from nlospipe.forward.taps import TapModel
 from nlospipe.simulator import rig_sim
-from nlospipe.simulator.noise import TapModel
 from nlospipe.stages.calibrate import patch_pixels
 
 
@@ -108,7 +109,7 @@ def _estimate(rig, frames=500, patch_px=8, seed=0):
 
 def test_acceptance_paper_rig_500_frames_within_2_percent_of_the_true_matrix(paper_rig):
     _, est = _estimate(paper_rig)
-    truth = rig_sim.true_correlation_matrix(paper_rig)
+    truth = true_correlation_matrix(paper_rig)
     err = cf.relative_frobenius_error(est.correlation, truth)
     assert err < 0.02, err
     assert 1e4 < est.condition_number < 1e6           # the real matrix: badly conditioned (~5e4)
@@ -117,7 +118,7 @@ def test_acceptance_paper_rig_500_frames_within_2_percent_of_the_true_matrix(pap
 
 def test_without_the_ambient_correction_c_would_be_a_quarter_too_small(small_rig):
     cal, est = _estimate(small_rig, patch_px=2)
-    truth = rig_sim.true_correlation_matrix(small_rig)
+    truth = true_correlation_matrix(small_rig)
     # interior bins: the simulator's measured correlation is cut to zero outside its table
     # (22.44-87.78 ns), so its first and last bins are half-empty, which a sweep cannot see
     inner = slice(3, -3)
@@ -131,6 +132,6 @@ def test_without_the_ambient_correction_c_would_be_a_quarter_too_small(small_rig
 
 def test_the_harmonic_model_is_smooth_but_rank_poor(small_rig):
     _, est = _estimate(small_rig, patch_px=2)
-    truth = rig_sim.true_correlation_matrix(small_rig)
+    truth = true_correlation_matrix(small_rig)
     err = cf.relative_frobenius_error(est.harmonic[:, 3:-3], truth[:, 3:-3])
     assert 0.02 < err < 0.15           # the measured matrix is not exactly 4 harmonics (8.5 % here)

@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nlospipe.grid import VoxelGrid
+from nlospipe.grid import VoxelGrid, same_columns
+from nlospipe.reconstruction.metrics import compare
 from nlospipe.reconstruction.surface import detection_threshold, surface_maps
 from nlospipe.rig.config import load_rig
 from nlospipe.rig.geometry import auto_depth_substeps, volume_grid
-from nlospipe.stages.evaluate import compare, same_columns
 
 RIGS = Path(__file__).resolve().parents[2] / "calib" / "rigs"
 GRID = VoxelGrid((0.0, 0.0, 1.0), (0.05, 0.05, 0.05), (10, 6, 8))
@@ -126,3 +126,21 @@ def test_threshold_zero_detects_no_empty_column_and_a_nan_voxel_blinds_nothing()
     damaged = surface_maps(volume, grid, relative=0.2)
     assert damaged.threshold == pytest.approx(clean.threshold, rel=0.05)  # the 99th percentile of one column fewer
     assert damaged.detected[1, 1] and damaged.detected[2, 3]
+
+
+@pytest.mark.parametrize("threshold, relative, name", [(-1.0, None, "threshold"), (float("nan"), None, "threshold"),
+                                                       (None, 0.0, "relative"), (None, 5.0, "relative")])
+def test_the_stages_refuse_a_bad_detection_as_the_cli_does(tmp_path, threshold, relative, name):
+    """render and evaluate check their detection arguments themselves, before opening any store."""
+    from nlospipe.errors import SettingsError
+    from nlospipe.reconstruction.surface import check_detection
+    from nlospipe.stages.evaluate import evaluate
+    from nlospipe.stages.render import render
+
+    for call in (lambda: check_detection(threshold, relative),
+                 lambda: render(tmp_path / "none.zarr", tmp_path / "figures", threshold, relative=relative),
+                 lambda: evaluate(tmp_path / "none.zarr", tmp_path / "truth.zarr", threshold, relative=relative)):
+        with pytest.raises(SettingsError, match=rf"^{name}: must be"):
+            call()
+    assert not (tmp_path / "figures").exists()
+    check_detection(0.0, 1.0)

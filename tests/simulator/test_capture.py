@@ -179,7 +179,7 @@ def test_frequency_subsets_re_simulate_identical_rows(small_rig, letters):
 def test_frames_and_samples_are_validated(small_rig, letters):
     from nlospipe.errors import SettingsError
 
-    with pytest.raises(SettingsError, match="frames must be at least 1"):
+    with pytest.raises(SettingsError, match=r"frames: 0 is out of range \(must be >= 1\)"):
         rig_sim.add_noise(small_rig, letters, 0, seed=0)
     with pytest.raises(SettingsError, match="samples_per_voxel"):
         rig_sim.render_scene(small_rig, "letters", samples_per_voxel=0)

@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter1d
 
-from nlospipe.forward.correlation import HarmonicCorrelation
+from nlospipe.forward.correlation import HarmonicCorrelation, true_correlation_matrix
 from nlospipe.forward.correlation_fit import fit_harmonics
-from nlospipe.simulator.rig_sim import true_correlation_matrix
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings, heide2013
 from nlospipe.solvers.istep.lin2014 import kaiser_window, lin2014
 from nlospipe.solvers.istep.tikhonov import tikhonov

@@ -242,3 +242,18 @@ def test_multiply_accepts_broadcastable_weights(weights_shape):
     op = Multiply((3, 4), w, np.float64)
     x = np.random.default_rng(0).standard_normal((3, 4))
     np.testing.assert_array_equal(op.forward(x), (x * w).reshape(3, 4))
+
+
+def test_a_scaled_operator_rounds_as_the_operator_times_the_scale_in_both_directions():
+    """``A * s`` (and ``s * A``) is ``s (A x)`` and ``s (A^H y)`` to the last bit: ADMM divides its
+    data operator by its norm this way, and its volumes stay those of the scaling it replaced."""
+    rng = np.random.default_rng(4)
+    m = sp.random(40, 30, density=0.3, random_state=2, dtype=np.float32).tocsr()
+    op = MatrixLinop(m)
+    x, y = rng.standard_normal(30).astype(np.float32), rng.standard_normal(40).astype(np.float32)
+    scale = 1.0 / 3.7
+    for scaled in (op * scale, scale * op):
+        np.testing.assert_array_equal(scaled.forward(x), op.forward(x) * np.float32(scale))
+        np.testing.assert_array_equal(scaled.adjoint(y), op.adjoint(y) * np.float32(scale))
+        assert scaled.oshape == op.oshape and scaled.ishape == op.ishape
+        assert dot_test(scaled, rng=rng) < 1e-5

@@ -9,7 +9,7 @@ import pytest
 import zarr
 
 from nlospipe.errors import NlosError, StoreError
-from nlospipe.simulator.rig_sim import true_correlation_matrix
+from nlospipe.forward.correlation import true_correlation_matrix
 from nlospipe.solvers.istep.heide2013 import Heide2013Settings
 from nlospipe.stages.calibrate import CalibrateSettings, calibrate
 from nlospipe.stages.prefactor import PrefactorSettings, prefactor

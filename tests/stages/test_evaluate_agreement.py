@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.evaluate import agreement
+from nlospipe.reconstruction.metrics import agreement
 
 
 def board(nz: int, depth_index: int, columns: slice) -> np.ndarray:

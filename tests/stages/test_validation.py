@@ -10,11 +10,12 @@ set is benchmarked, not tested, to keep CI short.
 import numpy as np
 import pytest
 
+from nlospipe.reconstruction.backprojection import filtered_backprojection
+from nlospipe.reconstruction.metrics import compare
 from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 from nlospipe.reconstruction.surface import surface_maps, volume_detection
+from nlospipe.scenes.stored_truth import truth_for
 from nlospipe.solvers.nnls import solve_nnls
-from nlospipe.stages.bench import filtered_backprojection
-from nlospipe.stages.evaluate import compare, truth_for
 from nlospipe.stages.interchange import import_tal
 from nlospipe.stages.reconstruct import reconstruct
 from nlospipe.stages.validation import DEFAULT_DIR, VOLUME, VOXEL_M

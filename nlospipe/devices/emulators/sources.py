@@ -84,7 +84,6 @@ class _Source:
         self.unknown_frequencies.add(round(frequency_mhz, 6))
         return None
 
-
     def _difference_e(self, index: int, frequency_mhz: float, delay_ns: float) -> np.ndarray:
         """Mean tap difference (2, pixels) of the lit pixels at unit exposure, electrons."""
         raise NotImplementedError
@@ -125,7 +124,7 @@ class SceneSource(_Source):
             return self.rendered.difference_e[:, cols].T
         key = (index, round(delay_ns, 9))
         if key not in self._shifted:
-            from nlospipe.simulator.rig_sim import OVERSAMPLE
+            from nlospipe.forward.correlation import OVERSAMPLE
 
             pmd = self.rig.settings.pmd
             binned = self.correlation.binned(pmd.time_ns + delay_ns, pmd.time_step_ns, OVERSAMPLE)

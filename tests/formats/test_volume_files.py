@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import tifffile
 
+from nlospipe.formats.volume_files import write_imagej_tiff, write_ome_zarr
 from nlospipe.grid import VoxelGrid
-from nlospipe.stages.volume_export import write_imagej_tiff, write_ome_zarr
 
 
 @pytest.fixture
