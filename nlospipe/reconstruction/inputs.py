@@ -13,7 +13,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from nlospipe.errors import NlosError, SettingsError
-from nlospipe.forward.wall_patches import capture_wall_map
 from nlospipe.rig.compare import check_same_rig
 from nlospipe.rig.config import Rig, rig_from_dict
 from nlospipe.rig.geometry import WallMap, valid_pixel_mask, wall_map
@@ -79,6 +78,22 @@ class CaptureInputs:
     wall_points: np.ndarray
     wall_normals: np.ndarray
     geometry_source: str
+
+
+def capture_wall_map(rig: Rig, capture) -> WallMap:
+    """The wall map a capture store was measured through: its own ``wall_points`` / ``wall_normals``
+    (height, width, 3) where it holds them (a capture of a transient store, ``simulate capture
+    --from-transient``; NaN where no pixel), else the rig's :func:`~nlospipe.rig.geometry.wall_map`."""
+    if capture is None or not capture.has("wall_points"):
+        return wall_map(rig)
+    cam = rig.settings.camera
+    points = capture.array("wall_points").astype(np.float64)
+    normals = capture.array("wall_normals").astype(np.float64) if capture.has("wall_normals") else None
+    expected = (cam.height_px, cam.width_px, 3)
+    if points.shape != expected or normals is None or normals.shape != expected:
+        raise NlosError(f"{str(capture.path)!r}: its wall_points / wall_normals must both have shape {expected}")
+    valid = valid_pixel_mask(rig) & np.isfinite(points).all(axis=-1) & np.isfinite(normals).all(axis=-1)
+    return WallMap(points, normals, valid)
 
 
 def calibrated_wall_map(rig: Rig, calibration) -> WallMap | None:

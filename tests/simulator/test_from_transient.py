@@ -9,7 +9,8 @@ import pytest
 
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.forward.correlation import correlation_for_rig
-from nlospipe.forward.wall_patches import capture_wall_map, pixel_footprint_m, valid_pixels
+from nlospipe.forward.wall_patches import pixel_footprint_m, valid_pixels
+from nlospipe.reconstruction.inputs import capture_wall_map
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.simulator import from_transient
 from nlospipe.simulator.from_transient import TransientInput, merged_rig, rebin, render_from_transient, signal_scale
