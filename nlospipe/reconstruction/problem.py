@@ -775,7 +775,8 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET,
         raise SettingsError("the orientation pass needs a transient whose data term is the transport P itself")
     t0 = time.perf_counter()
     threshold, relative = default_detection(bool(problem.inputs[0].metadata.get("calibrated_units", True)))
-    maps = surface_maps(volume, problem.grid, threshold, relative)
+    # the band and the slopes follow the peaks themselves (the pass was measured on them)
+    maps = surface_maps(volume, problem.grid, threshold, relative, depth_window_m=0.0)
     gx, gy = orientation.surface_slopes(maps, problem.grid)
     sloped = np.maximum(np.abs(gx), np.abs(gy)) > orientation.TILTED_SLOPE
     if not sloped.any():

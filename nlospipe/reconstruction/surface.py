@@ -5,8 +5,11 @@ wall plane):
 
 * ``confidence[y, x] = max_k v[k, y, x]`` (albedo x covered fraction units: a white board
   filling a voxel face reads about 0.8),
-* ``peak_depth[y, x] = z[argmax_k v[k, y, x]]`` refined to sub-voxel precision by the
-  vertex of the parabola through the peak and its two neighbours,
+* ``peak_depth[y, x]``: the depth of the column's peak ``z[argmax_k v[k, y, x]]``, refined to
+  sub-step precision: where the depth steps are finer than :data:`PEAK_WINDOW_M` (time-resolved
+  data, 1 cm steps) by the centroid of ``max(v, 0)`` over the steps within ``PEAK_WINDOW_M`` of
+  the peak; otherwise (cubic voxels: PMD rigs) by the vertex of the parabola through the peak and
+  its two neighbours,
 * ``expected_depth[y, x] = sum_k z_k p_k`` with ``p_k = max(v_k, 0) / sum_k max(v_k, 0)``
   (the column read as an occupancy probability),
 * ``albedo[y, x] = sum of max(v, 0) over the peak voxel and its two depth neighbours`` (the
@@ -40,6 +43,17 @@ DEFAULT_RELATIVE = 0.2
 
 REFERENCE_PERCENTILE = 99.0
 """The reference confidence is this percentile of the column confidences (robust to a few hot voxels)."""
+
+
+PEAK_WINDOW_M = 0.03
+"""Half-width (m) of the depth window around a column's peak whose centroid is the column's depth
+where the depth steps are finer (:func:`surface_maps`). A curved or tilted surface spans several
+steps within one 5 cm column and sends most light from its part that faces the wall, which lies
+nearer the wall than the surface at the column's centre; the centroid weighs the rest of it in.
+Measured on the four validation renders (signed median depth error over the detected occupied
+columns, peak vertex -> centroid within 3 cm): sphere -3.2 -> -2.4 cm, tilted -2.3 -> -2.0 cm,
+boards -0.3 -> -0.2 cm, letters 0.0 -> 0.0 cm, detection unchanged (docs/reconstruct.md, "Reading
+the volume"); 5 cm: sphere -1.9 cm. The window was chosen on those renders."""
 
 
 def default_detection(calibrated_units: bool) -> tuple[float | None, float]:
@@ -96,9 +110,11 @@ class SurfaceMaps:
 
 
 def surface_maps(volume: np.ndarray, grid: VoxelGrid, threshold: float | None = None,
-                 relative: float = DEFAULT_RELATIVE) -> SurfaceMaps:
+                 relative: float = DEFAULT_RELATIVE, depth_window_m: float = PEAK_WINDOW_M) -> SurfaceMaps:
     """The per-column maps of the module docstring, each (ny, nx) float32 (detected: bool), and the
-    absolute threshold used (``threshold``, or ``relative`` times the reference: :func:`detection_threshold`)."""
+    absolute threshold used (``threshold``, or ``relative`` times the reference: :func:`detection_threshold`).
+    ``depth_window_m`` is the half-width of the centroid window of ``peak_depth`` (0: the
+    parabola's vertex everywhere, as the orientation pass reads its first solve)."""
     volume = np.asarray(volume, np.float64)
     nz = volume.shape[0]
     z = grid.axes[2]
@@ -112,6 +128,15 @@ def surface_maps(volume: np.ndarray, grid: VoxelGrid, threshold: float | None = 
     with np.errstate(invalid="ignore", divide="ignore"):
         shift = np.where(inner, 0.5 * (lower - upper) / curvature, 0.0)
     peak_depth = z[peak_index] + np.clip(shift, -0.5, 0.5) * grid.voxel_size[2]
+    steps = int(round(depth_window_m / grid.voxel_size[2]))
+    if steps > 1:  # depth steps finer than the window: the centroid of the mass around the peak
+        k = np.arange(nz)[:, None, None]
+        around = (k >= peak_index - steps) & (k <= peak_index + steps)
+        local = np.where(around, np.maximum(volume, 0.0), 0.0)
+        local_mass = local.sum(axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            centroid = (local * z[:, None, None]).sum(axis=0) / local_mass
+        peak_depth = np.where(local_mass > 0, centroid, peak_depth)
     positive = np.maximum(volume, 0.0)
     mass = positive.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):

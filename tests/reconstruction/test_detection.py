@@ -144,3 +144,26 @@ def test_the_stages_refuse_a_bad_detection_as_the_cli_does(tmp_path, threshold, 
             call()
     assert not (tmp_path / "figures").exists()
     check_detection(0.0, 1.0)
+
+
+def test_peak_depth_is_the_centroid_around_the_peak_where_depth_steps_are_fine():
+    """With 1 cm depth steps a column's depth is the centroid of its mass within PEAK_WINDOW_M of
+    the peak (a surface spread over steps behind its brightest part reads deeper than that part);
+    mass beyond the window does not count; with 5 cm steps the parabola's vertex is kept."""
+    from nlospipe.reconstruction.surface import PEAK_WINDOW_M, surface_maps
+
+    fine = VoxelGrid((0.0, 0.0, 1.0), (0.05, 0.05, 0.01), (40, 1, 1))
+    volume = np.zeros((40, 1, 1))
+    volume[10:14, 0, 0] = [1.0, 0.8, 0.6, 0.4]
+    volume[30, 0, 0] = 0.9  # far outside the window: another surface, not this one's spread
+    z = fine.axes[2]
+    steps = round(PEAK_WINDOW_M / 0.01)
+    window = slice(10 - steps, 10 + steps + 1)
+    expected = float((volume[window, 0, 0] * z[window]).sum() / volume[window, 0, 0].sum())
+    maps = surface_maps(volume, fine, threshold=0.1)
+    assert maps.peak_depth_m[0, 0] == pytest.approx(expected, abs=1e-6) and expected > z[10] + 0.01
+    vertex = surface_maps(volume, fine, threshold=0.1, depth_window_m=0.0).peak_depth_m[0, 0]
+    assert z[10] - 0.005 <= vertex < expected  # the parabola stays at the brightest step
+    coarse = VoxelGrid((0.0, 0.0, 1.0), (0.05, 0.05, 0.05), (40, 1, 1))
+    np.testing.assert_array_equal(surface_maps(volume, coarse, threshold=0.1).peak_depth_m,
+                                  surface_maps(volume, coarse, threshold=0.1, depth_window_m=0.0).peak_depth_m)
