@@ -74,13 +74,15 @@ def clean_cache(
 ):
     """Remove temporaries left by interrupted writes (older than an hour) and damaged entries; with
     --older-than DAYS or --all also cached operators."""
+    from nlospipe.cli.common import with_flag_names
     from nlospipe.cli.display import console
     from nlospipe.errors import SettingsError
     from nlospipe.reconstruction.operator_cache import clean
 
-    if older_than is not None and older_than < 0:
-        raise SettingsError(f"--older-than must be >= 0 days, got {older_than}")
-    removed = clean(_dirs(folders), older_than, everything)
+    try:
+        removed = clean(_dirs(folders), older_than, everything)
+    except SettingsError as exc:
+        raise SettingsError(with_flag_names(str(exc), {"older_than_days": "--older-than"}, leading_only=True)) from None
     for e in removed:
         console.print(f"removed {e.kind} {e.path} ({e.bytes / 1e6:.1f} MB)")
     console.print(f"removed {len(removed)} entries, {sum(e.bytes for e in removed) / 1e6:.1f} MB")

@@ -147,7 +147,10 @@ def list_entries(dirs: list[Path]) -> list[CacheEntry]:
 
 def clean(dirs: list[Path], older_than_days: float | None = None, everything: bool = False) -> list[CacheEntry]:
     """Remove from ``dirs``: stale temporaries and damaged entries always; operators not modified for
-    ``older_than_days`` days, or all with ``everything``. Returns what was removed."""
+    ``older_than_days`` days, or all with ``everything``. Returns what was removed; an
+    ``older_than_days`` below 0 or not a number is refused before anything is removed."""
+    if older_than_days is not None and not (isinstance(older_than_days, (int, float)) and older_than_days >= 0):
+        raise SettingsError(f"older_than_days: must be >= 0 days, got {older_than_days}")
     removed = []
     for entry in list_entries(dirs):
         stale = entry.kind == "temporary" and entry.age_s > STALE_TEMPORARY_S

@@ -114,3 +114,18 @@ def test_cache_list_looks_in_the_operators_folder_here(tmp_path, monkeypatch):
     assert Path("operators") in default_dirs()
     result = invoke("cache", "list")
     assert result.exit_code == 0 and "./operators" in " ".join(result.output.split())
+
+
+@pytest.mark.parametrize("days", [-1.0, float("nan")])
+def test_clean_refuses_a_negative_age_before_removing_anything(tmp_path, days):
+    """operator_cache.clean checks its age itself (the CLI's --older-than maps onto it)."""
+    from nlospipe.errors import SettingsError
+
+    stale = tmp_path / ".tmp-old"
+    stale.mkdir()
+    os.utime(stale, (0, 0))
+    with pytest.raises(SettingsError, match=r"^older_than_days: must be >= 0 days"):
+        operator_cache.clean([tmp_path], days)
+    assert stale.exists()
+    result = invoke("cache", "clean", tmp_path, "--older-than", "-1")
+    assert result.exit_code == 1 and "--older-than: must be >= 0 days" in result.output and stale.exists()
