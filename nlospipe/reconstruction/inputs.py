@@ -80,31 +80,19 @@ class CaptureInputs:
     geometry_source: str
 
 
-def capture_wall_map(rig: Rig, capture) -> WallMap:
-    """The wall map a capture store was measured through: its own ``wall_points`` / ``wall_normals``
-    (height, width, 3) where it holds them (a capture of a transient store, ``simulate capture
-    --from-transient``; NaN where no pixel), else the rig's :func:`~nlospipe.rig.geometry.wall_map`."""
-    if capture is None or not capture.has("wall_points"):
-        return wall_map(rig)
-    cam = rig.settings.camera
-    points = capture.array("wall_points").astype(np.float64)
-    normals = capture.array("wall_normals").astype(np.float64) if capture.has("wall_normals") else None
-    expected = (cam.height_px, cam.width_px, 3)
-    if points.shape != expected or normals is None or normals.shape != expected:
-        raise NlosError(f"{str(capture.path)!r}: its wall_points / wall_normals must both have shape {expected}")
-    valid = valid_pixel_mask(rig) & np.isfinite(points).all(axis=-1) & np.isfinite(normals).all(axis=-1)
-    return WallMap(points, normals, valid)
-
-
-def calibrated_wall_map(rig: Rig, calibration) -> WallMap | None:
-    """The calibration store's wall map (``calibrate --geometry``), None when it holds none."""
-    if not calibration.has("wall_points"):
+def stored_wall_map(rig: Rig, store) -> WallMap | None:
+    """The wall map a store holds (``wall_points`` / ``wall_normals``, (height, width, 3), NaN where no
+    pixel): a capture of a transient store (``simulate capture --from-transient``) or a calibration
+    with a calibrated geometry (``calibrate --geometry``); None when it holds none."""
+    if not store.has("wall_points"):
         return None
-    points, normals = calibration.array("wall_points"), calibration.array("wall_normals")
     expected = (rig.settings.camera.height_px, rig.settings.camera.width_px, 3)
-    if points.shape != expected or normals.shape != expected:
-        raise NlosError(f"the calibration's wall_points have shape {points.shape}, expected {expected}")
-    points, normals = points.astype(np.float64), normals.astype(np.float64)
+    points = store.array("wall_points").astype(np.float64)
+    normals = store.array("wall_normals").astype(np.float64) if store.has("wall_normals") else None
+    if points.shape != expected or normals is None or normals.shape != expected:
+        got = (points.shape, None if normals is None else normals.shape)
+        raise NlosError(f"{str(store.path)!r}: its wall_points / wall_normals must both have shape {expected}, "
+                        f"got {got[0]} and {got[1]}")
     valid = valid_pixel_mask(rig) & np.isfinite(points).all(axis=-1) & np.isfinite(normals).all(axis=-1)
     return WallMap(points, normals, valid)
 
@@ -117,15 +105,14 @@ def capture_geometry(rig: Rig, capture, calibration, geometry: str = "auto") -> 
     if geometry not in GEOMETRIES:
         raise SettingsError(f"geometry must be one of {', '.join(GEOMETRIES)}, got {geometry!r}")
     if geometry in ("auto", "calibration"):
-        wall = calibrated_wall_map(rig, calibration)
+        wall = stored_wall_map(rig, calibration)
         if wall is not None:
             return wall, "calibration"
         if geometry == "calibration":
             raise NlosError(f"the calibration {str(calibration.path)!r} holds no wall geometry (calibrate with "
                             f"--geometry)")
-    if capture.has("wall_points"):
-        return capture_wall_map(rig, capture), "capture"
-    return wall_map(rig), "rig"
+    wall = stored_wall_map(rig, capture)
+    return (wall, "capture") if wall is not None else (wall_map(rig), "rig")
 
 
 def read_capture_inputs(capture, calibration, geometry: str = "auto") -> CaptureInputs:

@@ -10,7 +10,7 @@ import pytest
 from nlospipe.errors import NlosError, SettingsError
 from nlospipe.forward.correlation import correlation_for_rig
 from nlospipe.forward.wall_patches import pixel_footprint_m, valid_pixels
-from nlospipe.reconstruction.inputs import capture_wall_map
+from nlospipe.reconstruction.inputs import stored_wall_map
 from nlospipe.rig.config import rig_from_dict
 from nlospipe.simulator import from_transient
 from nlospipe.simulator.from_transient import TransientInput, merged_rig, rebin, render_from_transient, signal_scale
@@ -110,7 +110,7 @@ def test_the_capture_of_a_transient_has_its_rig_pixels_truth_and_wall_map(tmp_pa
     for name in ("depth_m", "albedo", "coverage", "occupancy", "transient"):
         np.testing.assert_allclose(b.array(f"truth/{name}"), a.array(f"truth/{name}"), rtol=1e-5, atol=1e-6)
     # the wall map is the transient's samples
-    wall = capture_wall_map(rig_from_dict(b.rig), b)
+    wall = stored_wall_map(rig_from_dict(b.rig), b)
     t = open_store(exact_transient, "transient")
     index = t.array("pixel_index")
     np.testing.assert_allclose(wall.points[index[:, 0], index[:, 1]], t.array("wall_points"))
