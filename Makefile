@@ -14,10 +14,14 @@ RUN    ?= run
 
 setup: $(STAMP)
 
+# byte-compile the installed packages once: where PYTHONDONTWRITEBYTECODE is set (as on our CI
+# machines) pip leaves no .pyc, and every command would compile numba's, scipy's and zarr's
+# sources again at each start (reconstruct of a validation render: 5.4 -> 3.5 s wall)
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
+	$(BIN)/python -m compileall -q -j 0 $$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
 	touch $(STAMP)
 
 test: $(STAMP)

@@ -26,13 +26,22 @@ ground-truth depth and albedo map each (its README). For every scene this bench
    (:func:`nlospipe.reconstruction.metrics.compare`: ``recall_10cm`` over all occupied 5 cm columns,
    ``false_positive_rate`` over the empty ones, the signed median depth error), and, for
    comparison with the peers' numbers in the validation README (scored at their best threshold),
-   also at the oracle threshold that maximises ``recall_10cm - false_positive_rate``.
+   also at the oracle threshold that maximises ``recall_10cm - false_positive_rate``;
+4. times ``default`` twice in its child process: cold (the first run, what a command-line
+   ``reconstruct`` pays, numba's loading of its compiled kernels included) and warm (a second run
+   in the same process);
+5. where y-tal is installed in its own environment (:data:`PEER_PYTHON`, or the interpreter passed),
+   runs ``scripts/bench_ytal.py`` on the scene in its own processes (y-tal is GPL-3: never
+   imported here) and reports the time ratios ``default / bp`` and ``default / fbp``, cold to cold
+   and warm to warm (:func:`time_ratios`).
 """
 
 from __future__ import annotations
 
+import json
 import multiprocessing as mp
 import resource
+import subprocess
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -56,6 +65,10 @@ PMD_RIG = ROOT / "calib" / "rigs" / "paper.toml"
 """The sensor rig of the ``pmd`` configuration."""
 PMD_FRAMES = 10
 """Frames of the ``pmd`` capture (the paper's 4-minute capture); the calibration sweep has 500."""
+PEER_SCRIPT = ROOT / "scripts" / "bench_ytal.py"
+"""The peer benchmark (y-tal's ``bp`` and ``fbp``), run in its own process and environment."""
+PEER_PYTHON = ROOT / ".venv-ytal" / "bin" / "python"
+"""Where the peer's environment is looked for by default (set-up: ``scripts/bench_ytal.py``)."""
 
 
 def validation_files(folder: str | Path | None, scenes=SCENES) -> dict[str, tuple[Path, Path]]:
@@ -115,8 +128,8 @@ def prepare_pmd(transient: Path, folder: Path) -> tuple[Path, Path]:
 
 
 def _run_config(args) -> dict:
-    """Child process: one configuration on one imported scene."""
-    config, transient, calibration = args
+    """Child process: one configuration on one imported scene (``warm``: time it a second time)."""
+    config, transient, calibration, warm = args
     from nlospipe.reconstruction.backprojection import filtered_backprojection
     from nlospipe.reconstruction.metrics import compare
     from nlospipe.reconstruction.problem import (
@@ -144,7 +157,7 @@ def _run_config(args) -> dict:
     t_model = time.perf_counter() - t0
     t1 = time.perf_counter()
     method = "fbp" if config == "fbp" else choose_solver(settings.solver, problem.info["depth_substeps"])
-    iterations = 0
+    iterations, result = 0, None
     if method == "fbp":
         volume = filtered_backprojection(problem.data_op, problem.data)
     else:  # as reconstruct solves: the chosen solver, then the orientation pass where it applies
@@ -156,12 +169,18 @@ def _run_config(args) -> dict:
     detection = default_detection(bool(store.metadata.get("calibrated_units", True)))
     metrics = compare(volume, problem.grid, truth["depth_m"], truth["albedo"], truth["coverage"], *detection)
     metrics |= oracle_scores(volume, problem.grid, truth)
-    return {"config": config, "solver": method, "seconds_model": t_model, "seconds_solve": t_solve,
-            "seconds_total": t_model + t_solve, "iterations": iterations,
-            "relative_residual": relative_residual(problem, volume) if method != "fbp" else None,
-            "depth_substeps": problem.info["depth_substeps"], "pixel_bin": problem.info["pixel_bin"],
-            "operator_nnz": problem.info["operator"].get("facet_nnz", problem.info["operator"].get("nnz")),
-            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "metrics": metrics}
+    row = {"config": config, "solver": method, "seconds_model": t_model, "seconds_solve": t_solve,
+           "seconds_total": t_model + t_solve, "seconds_warm_total": None, "iterations": iterations,
+           "relative_residual": relative_residual(problem, volume) if method != "fbp" else None,
+           "depth_substeps": problem.info["depth_substeps"], "pixel_bin": problem.info["pixel_bin"],
+           "operator_nnz": problem.info["operator"].get("facet_nnz", problem.info["operator"].get("nnz")),
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, "metrics": metrics}
+    if warm:  # the same work again in this process (numba's kernels loaded, the files in the page
+        del problem, volume, result  # cache), after the peak memory above was read and the first run let go
+        t2 = time.perf_counter()
+        solve_problem(load_problem(transient, calibration, settings), settings)
+        row["seconds_warm_total"] = time.perf_counter() - t2
+    return row
 
 
 @dataclass
@@ -170,11 +189,52 @@ class ValidationResult:
     folder: str
     rows: list[dict] = field(default_factory=list)
     import_s: dict = field(default_factory=dict)
+    peers: list[dict] = field(default_factory=list)
+    """y-tal's rows (``scripts/bench_ytal.py``: scene, method, seconds, seconds_warm, scores)."""
+    peer_note: str | None = None
+    """Why the peers did not run (or ran only in part), None when they ran."""
+    ratios: list[dict] = field(default_factory=list)
+    """:func:`time_ratios` of the run."""
+
+
+def run_peer(python: str | Path, folder: str | Path, scene: str, out_dir: Path) -> list[dict]:
+    """y-tal's ``bp`` and ``fbp`` on one scene: ``scripts/bench_ytal.py`` run by the interpreter
+    ``python`` of y-tal's own environment, in its own processes; its rows. An error naming the
+    cause when it fails."""
+    target = out_dir / f"ytal-{scene}.json"
+    command = [str(python), str(PEER_SCRIPT), str(folder), "--scenes", scene, "-o", str(target)]
+    try:
+        subprocess.run(command, check=True, capture_output=True, text=True)
+    except (OSError, subprocess.CalledProcessError) as exc:
+        tail = (getattr(exc, "stderr", None) or str(exc)).strip().splitlines()[-1:]
+        raise NlosError(f"the peer benchmark failed on {scene!r} ({' '.join(command)}): {' '.join(tail)}") from exc
+    return json.loads(target.read_text())
+
+
+def time_ratios(result: ValidationResult) -> list[dict]:
+    """Per scene with a ``default`` row and peer rows: ``default``'s time over y-tal's ``bp`` and
+    ``fbp``, cold to cold (each the first run in a fresh process) and warm to warm (a second run in
+    the same process); ours is model + solve (reading the store included), theirs the solve alone."""
+    ours = {row["scene"]: row for row in result.rows if row["config"] == "default"}
+    ratios = []
+    for scene, row in ours.items():
+        peers = {p["method"]: p for p in result.peers if p["scene"] == scene}
+        if not peers:
+            continue
+        entry = {"scene": scene, "seconds": row["seconds_total"], "seconds_warm": row.get("seconds_warm_total")}
+        for method, peer in sorted(peers.items()):
+            entry[f"{method}_seconds"], entry[f"{method}_seconds_warm"] = peer["seconds"], peer.get("seconds_warm")
+            entry[f"ratio_{method}"] = row["seconds_total"] / peer["seconds"]
+            warm = (entry["seconds_warm"], peer.get("seconds_warm"))
+            entry[f"ratio_{method}_warm"] = warm[0] / warm[1] if None not in warm else None
+        ratios.append(entry)
+    return ratios
 
 
 def run_validation(out_dir: str | Path, configs=DEFAULT_CONFIGS, scenes=SCENES, folder: str | Path | None = None,
-                   progress=QUIET) -> ValidationResult:
-    """Import every scene (once) and run every configuration on it (module docstring)."""
+                   progress=QUIET, peer_python: str | Path | None = None) -> ValidationResult:
+    """Import every scene (once) and run every configuration on it (module docstring); with
+    ``peer_python`` (the interpreter of y-tal's environment) also y-tal on each scene."""
     from nlospipe.machine import machine_description
     from nlospipe.stages.interchange import import_tal
 
@@ -198,10 +258,17 @@ def run_validation(out_dir: str | Path, configs=DEFAULT_CONFIGS, scenes=SCENES, 
             for config in configs:
                 source, calibration = (str(pmd[0]), str(pmd[1])) if config == "pmd" else (str(transient), None)
                 with context.Pool(1, initializer=default_sigterm) as pool:
-                    row = pool.apply(_run_config, ((config, source, calibration),))
+                    row = pool.apply(_run_config, ((config, source, calibration, config == "default"),))
                 row["scene"] = scene
                 result.rows.append(row)
                 m = row["metrics"]
                 advance(1, status=f"{scene} {config}: {row['seconds_total']:.1f} s, recall {m['recall_10cm']:.2f}, "
                                   f"false positives {m['false_positive_rate']:.2f}")
+            if peer_python is not None and result.peer_note is None:
+                try:
+                    result.peers += run_peer(peer_python, result.folder, scene, out)
+                except NlosError as exc:
+                    result.peer_note = str(exc)
+                    progress.note(f"note: {exc}; the peers are left out from here on")
+    result.ratios = time_ratios(result)
     return result
