@@ -70,6 +70,14 @@ def info(
                       f"{orientation.get('mean_abs_slope_y', float('nan')):.2f}), facets of "
                       f"{orientation.get('facet_samples')} x {orientation.get('facet_samples')} samples{band}; the "
                       f"convergence above is the solve on facets")
+        dome = orientation.get("dome")
+        if isinstance(dome, dict) and dome.get("tried"):
+            kept = "the dome's slopes kept" if dome.get("kept") else "the plane fit's slopes kept"
+            how = (f"stopped at iteration {dome['stopped_at']}" if dome.get("stopped_at") else
+                   f"residual {dome.get('residual', float('nan')):.4f} against the plane fit's "
+                   f"{dome.get('plane_residual', float('nan')):.4f}")
+            console.print(f"  slopes: {orientation.get('slopes', 'plane')}; a convex dome over each object was tried "
+                          f"({how}): {kept}")
     sessions = (record.get("metadata") or {}).get("sessions")
     if isinstance(sessions, list) and sessions and isinstance(sessions[-1], dict):
         last = sessions[-1]

@@ -78,6 +78,11 @@ def reconstruct(
                                     "auto (on where NNLS fits a time-resolved transient with the sparse linear "
                                     "operator). The second solve models only the voxels from 8 cm in front of the "
                                     "first surface to 25 cm behind it (docs/reconstruct.md)"),
+    dome: bool = typer.Option(True, "--dome/--no-dome", metavar="",
+                              help="in the orientation pass (with NNLS), also solve on the slopes of a convex dome "
+                                   "over each object (flat at its middle, steep at its outline) and keep that volume "
+                                   "where it fits the data better than the plane fit's; stopped early where it is "
+                                   "clearly worse (docs/reconstruct.md, \"The dome\")"),
     facet_iter: int = typer.Option(None, "--facet-iter", help="NNLS iterations at most in the orientation pass's "
                                    "solve on facets (default 200; --max-iter sets the first solve's; ADMM uses "
                                    "--max-iter in both)"),
@@ -101,7 +106,7 @@ def reconstruct(
                                        time_blur_fwhm_ns=time_blur, time_model=time_model,
                                        coarse_factor=coarse_to_fine, depth_substeps=depth_substeps,
                                        solver=solver_name, data_support=data_support, noise_model=noise_model,
-                                       orientation=orientation,
+                                       orientation=orientation, dome=dome,
                                        cache_dir=str(cache_dir) if cache_dir is not None else None)
     except ValueError as exc:
         raise SettingsError(with_flag_names(str(exc), {

@@ -20,6 +20,15 @@ near the wall). The same data term (with the same noise weights) is then solved 
 with the same solver settings, up to ``facet_max_iter`` NNLS iterations (200 against the first
 solve's 60).
 
+A second hypothesis for the slopes (session 14): on a curved object the first solve's depth map is
+flat, so the plane fit finds no slope where a sphere's rim needs steep ones. :func:`dome_slopes`
+gives each connected part of the band's columns the slopes of a convex dome over its outline,
+and :func:`nlospipe.reconstruction.problem.solve_problem` solves on those too and keeps the
+volume whose residual is the lower (the data choose; the dome's solve stops early at
+:data:`DOME_CHECKPOINTS` where it is clearly behind). On the validation renders the sphere's data
+choose the dome (recall 0.75 -> 0.90) and the other three the plane fit (docs/reconstruct.md,
+item 9).
+
 Why: with point voxels the 35-degree board of the validation set came out as two terraces facing
 the wall, 5.2 cm too near it, with its middle missing. The facet model knows that a tilted
 surface spans depths across one column and sends its light unevenly towards the wall. Measured
@@ -79,6 +88,15 @@ boards, tilted, sphere, letters; docs/reconstruct.md item 8)."""
 
 ORIENTATION_MODES = ("auto", "on", "off")
 
+DOME_CHECKPOINTS = ((20, 1.4), (60, 1.0))
+"""``(iteration, factor)``: the dome's facet solve (:func:`dome_slopes`) stops early when, at that
+iteration, its residual exceeds ``factor`` times the plane solve's at the same iteration. Measured
+on the four validation renders (relative residual at iterations 30 / 60, plane against dome): the
+sphere 0.097 / 0.086 against 0.108 / 0.074 (the dome behind at 30, ahead from 40 on, 0.057
+against 0.083 at the end), boards 0.090 / 0.070 against 0.157 / 0.131, tilted 0.075 / 0.055
+against 0.125 / 0.099, letters 0.153 / 0.145 against 0.279 / 0.241. The checkpoints only save
+time: the dome is kept only where its final residual is the lower."""
+
 
 def surface_slopes(maps: SurfaceMaps, grid: VoxelGrid, window: int = WINDOW, max_jump_m: float = MAX_JUMP_M,
                    min_neighbours: int = MIN_NEIGHBOURS, max_slope: float = MAX_SLOPE) -> tuple[np.ndarray, np.ndarray]:
@@ -103,6 +121,48 @@ def surface_slopes(maps: SurfaceMaps, grid: VoxelGrid, window: int = WINDOW, max
     return gx, gy
 
 
+def dome_slopes(silhouette: np.ndarray, grid: VoxelGrid, min_columns: int = MIN_NEIGHBOURS,
+                max_slope: float = MAX_SLOPE) -> tuple[np.ndarray, np.ndarray]:
+    r"""``(g_x, g_y)`` per column (ny, nx): the slopes of a convex dome over each connected part
+    (8-neighbours, at least ``min_columns`` columns) of ``silhouette``, 0 elsewhere.
+
+    A convex object seen from the wall turns away from it towards its outline: a sphere of radius
+    ``R`` lies ``R - sqrt(R^2 - rho^2)`` behind its nearest point at a distance ``rho`` from its
+    axis, so its slope ``rho / sqrt(R^2 - rho^2)`` grows from 0 on the axis without bound at the
+    outline. For an outline of any shape, ``D(x, y)`` is the distance (m) from a column's centre to
+    the outline (:func:`scipy.ndimage.distance_transform_edt` on the part, less half a column),
+    ``R`` its largest value plus half a column (the part's inradius) and ``rho = R - D``; the
+    slope's size is as above, its direction ``-grad D / |grad D|`` (deeper away from the middle),
+    and both components are clipped to ``max_slope``. On a disc this is the sphere's slopes; on a
+    long part a ridge. The first solve cannot find these slopes itself: it reads the rim's light as
+    the front's lateral blur, so its depth map is flat (docs/reconstruct.md, "The dome")."""
+    from scipy import ndimage
+
+    dx, dy = grid.voxel_size[0], grid.voxel_size[1]
+    labels, count = ndimage.label(silhouette, structure=np.ones((3, 3), bool))
+    gx, gy = np.zeros(silhouette.shape), np.zeros(silhouette.shape)
+    for k in range(1, count + 1):
+        part = labels == k
+        if part.sum() < min_columns:
+            continue
+        inside = ndimage.distance_transform_edt(np.pad(part, 1), sampling=(dy, dx))[1:-1, 1:-1] - 0.5 * dx
+        radius = float(inside[part].max()) + 0.5 * dx
+        grad_y, grad_x = np.gradient(inside, dy, dx)
+        length = np.hypot(grad_x, grad_y)
+        length[length == 0] = 1.0
+        rho = np.clip(radius - inside, 0.0, 0.999 * radius)
+        size = rho / np.sqrt(radius**2 - rho**2)
+        gx[part] = (-size * grad_x / length)[part]
+        gy[part] = (-size * grad_y / length)[part]
+    return np.clip(gx, -max_slope, max_slope), np.clip(gy, -max_slope, max_slope)
+
+
+def band_columns(maps: SurfaceMaps, fraction: float = BAND_FRACTION) -> np.ndarray:
+    """The columns (ny, nx) that :func:`surface_band` models: confidence at least ``fraction`` times
+    the threshold ``maps`` were read with."""
+    return maps.confidence >= fraction * maps.threshold
+
+
 def surface_band(maps: SurfaceMaps, grid: VoxelGrid, fraction: float = BAND_FRACTION, near_m: float = BAND_NEAR_M,
                  far_m: float = BAND_FAR_M) -> np.ndarray:
     """Boolean mask (grid shape) of the voxels the facet solve models: in every column whose confidence
@@ -110,7 +170,7 @@ def surface_band(maps: SurfaceMaps, grid: VoxelGrid, fraction: float = BAND_FRAC
     first solve's ``maps`` were read with, the voxels whose centre depth ``z`` satisfies
     ``d - near_m <= z <= d + far_m`` for the column's peak depth ``d`` (metres from the wall)."""
     z = grid.axes[2]
-    depth = np.where(maps.confidence >= fraction * maps.threshold, maps.peak_depth_m, np.nan)
+    depth = np.where(band_columns(maps, fraction), maps.peak_depth_m, np.nan)
     offset = z[:, None, None] - depth[None].astype(np.float64)
     with np.errstate(invalid="ignore"):  # the maps are float32: a micron of slack for the rounding
         return (offset >= -near_m - 1e-6) & (offset <= far_m + 1e-6)
@@ -166,8 +226,11 @@ class OrientationRecord:
     seconds: float
     first_voxels: int = 0
     band_voxels: int = 0
+    slopes: str = "plane"
+    """Where the slopes came from: ``plane`` (:func:`surface_slopes`) or ``dome`` (:func:`dome_slopes`)."""
 
     def to_dict(self) -> dict:
         return {"sloped_columns": self.sloped_columns, "mean_abs_slope_x": self.mean_abs_slope_x,
                 "mean_abs_slope_y": self.mean_abs_slope_y, "facet_samples": self.facet_samples,
-                "seconds": self.seconds, "first_voxels": self.first_voxels, "band_voxels": self.band_voxels}
+                "seconds": self.seconds, "first_voxels": self.first_voxels, "band_voxels": self.band_voxels,
+                "slopes": self.slopes}

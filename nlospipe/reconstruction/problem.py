@@ -79,7 +79,10 @@ class ReconstructSettings:
     model ``none`` and depth substeps above 1; uniform otherwise); ``orientation`` re-solves once with
     every voxel a facet tilted like the surface the first solve found
     (:mod:`nlospipe.reconstruction.orientation`): ``on``, ``off`` or ``auto`` (on where NNLS fits a
-    time-resolved transient with the sparse linear-kernel operator)."""
+    time-resolved transient with the sparse linear-kernel operator); ``dome`` lets that pass (with
+    NNLS) also solve on the slopes of a convex dome over each object
+    (:func:`nlospipe.reconstruction.orientation.dome_slopes`) and keep that volume where its
+    residual is the lower (:func:`solve_problem`)."""
 
     voxel_size_m: float | None = strict.field_spec(None, unit="m", lo=0.001, hi=1.0, doc="voxel edge (None: the rig's)")
     pixel_bin: int = strict.field_spec(0, lo=0, hint="0: auto", doc="N x N pixels binned into one wall patch (0: auto)")
@@ -102,6 +105,8 @@ class ReconstructSettings:
     noise_model: str = strict.field_spec("auto", choices=noise_weights.NOISE_MODELS,
                                          doc="weights of the transient's samples")
     orientation: str = strict.field_spec("auto", choices=orientation.ORIENTATION_MODES, doc="the pass on tilted facets")
+    dome: bool = strict.field_spec(True, doc="in the orientation pass, also try a convex dome's slopes over each "
+                                             "object and keep them where they fit the data better")
     cache_dir: str | None = strict.field_spec(None, doc="folder of the operator cache (None: the default)")
 
     def __post_init__(self):
@@ -667,14 +672,21 @@ def relative_residual(problem: Problem, volume: np.ndarray) -> float:
         problem.data_op.forward(np.asarray(volume, np.float32)).astype(np.float64) - data)) / b_norm
 
 
+class _StoppedEarly(Exception):
+    """Raised from a solve's callback when its ``stop`` test says so (the dome's trial)."""
+
+
 def _solve(method: str, problem: Problem, solver: ADMMSettings, nnls: NNLSSettings, coarse: CoarseStage | None,
-           progress, label: str = ""):
-    """One solve of ``problem`` with ``method`` (``nnls`` or ``admm``), with its progress bar."""
+           progress, label: str = "", stop=None):
+    """One solve of ``problem`` with ``method`` (``nnls`` or ``admm``), with its progress bar;
+    ``stop(record)`` (NNLS only) true ends it by raising :class:`_StoppedEarly`."""
     if method == "nnls":
         with progress.task(f"NNLS (FISTA){label}", total=nnls.max_iter) as advance:
             def show_nnls(record):
                 advance(1, status=f"it {record.iteration} residual {record.primal_residual:.3f} "
                                   f"change {record.dual_residual:.1e}")
+                if stop is not None and stop(record):
+                    raise _StoppedEarly(record.iteration)
 
             return solve_nnls(problem.data_op, problem.data, problem.column_norms, nnls, callback=show_nnls)
     total = solver.irl1_rounds * solver.max_iter
@@ -747,23 +759,83 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
         progress.note("orientation pass: no column of the first solve is tilted; its volume is kept")
         problem.info["orientation"] = {"skipped": "no tilted column", "first_solve": first}
         return problem, result, method
+    first_problem, first_volume = problem, result.volume
     problem, record = oriented
-    result = _solve(method, problem, solver, replace(nnls, max_iter=nnls.facet_max_iter), coarse, progress,
-                    " on facets")
-    problem.info["orientation"] = record.to_dict() | {"first_solve": first}
+    facet_nnls = replace(nnls, max_iter=nnls.facet_max_iter)
+    result = _solve(method, problem, solver, facet_nnls, coarse, progress, " on facets")
     progress.note(f"orientation pass: {record.sloped_columns} columns tilted (mean |dz/dx| "
                   f"{record.mean_abs_slope_x:.2f}, |dz/dy| {record.mean_abs_slope_y:.2f}), solved again on facets "
                   f"in the band around the first surface ({record.band_voxels} of {record.first_voxels} voxels)")
+    dome = None
+    if settings.dome and method == "nnls":
+        left = budget - problem.info["operator"]["facet_nnz"]  # the plane's P stays held meanwhile
+        dome = _dome_trial(first_problem, first_volume, problem, result, facet_nnls, coarse, progress,
+                           max(int(left), 0) if math.isfinite(left) else None)
+    if dome is not None and dome["kept"]:
+        problem, record, result = dome.pop("problem"), dome.pop("record"), dome.pop("result")
+    elif dome is not None:
+        for key in ("problem", "record", "result"):
+            dome.pop(key, None)
+    problem.info["orientation"] = record.to_dict() | {"first_solve": first} | ({"dome": dome} if dome else {})
     return problem, result, method
 
 
-def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET,
-                     max_nnz: int | None = None) -> tuple[Problem, orientation.OrientationRecord] | None:
+def _dome_trial(first_problem: Problem, first_volume: np.ndarray, plane_problem: Problem, plane_result,
+                nnls: NNLSSettings, coarse, progress, max_nnz: int | None) -> dict | None:
+    """The orientation pass once more on the slopes of a convex dome over each object
+    (:func:`nlospipe.reconstruction.orientation.dome_slopes`, over the band's columns), against the
+    plane fit's solve (``plane_problem``, ``plane_result``). The dome's solve stops at the
+    :data:`~nlospipe.reconstruction.orientation.DOME_CHECKPOINTS` where its residual is clearly
+    behind the plane's; the dome is kept (``kept``) where it runs to the end and its relative
+    residual ``||W P v - W b|| / ||W b||`` is the lower. Returns the record (with ``problem``,
+    ``record`` and ``result`` of the dome where kept), or None where no dome could be built."""
+    from nlospipe.forward.facets import FacetBudgetError
+
+    try:
+        oriented = oriented_problem(first_problem, first_volume, progress, max_nnz=max_nnz, slopes="dome")
+    except FacetBudgetError:
+        progress.note("orientation pass: the dome's P of facets is above the memory budget; the plane fit's "
+                      "slopes are kept")
+        return {"tried": False, "kept": False, "why": "memory budget"}
+    if oriented is None:
+        return None
+    problem, record = oriented
+    plane_history = [r.primal_residual for r in plane_result.history]
+
+    def behind(rec) -> bool:
+        for iteration, factor in orientation.DOME_CHECKPOINTS:
+            if rec.iteration == iteration and plane_history:
+                return rec.primal_residual > factor * plane_history[min(iteration, len(plane_history)) - 1]
+        return False
+
+    plane_residual = relative_residual(plane_problem, plane_result.volume)
+    entry = {"tried": True, "plane_residual": plane_residual, "sloped_columns": record.sloped_columns,
+             "mean_abs_slope_x": record.mean_abs_slope_x, "mean_abs_slope_y": record.mean_abs_slope_y,
+             "facet_nnz": problem.info["operator"]["facet_nnz"], "build_seconds": record.seconds}
+    try:
+        result = _solve("nnls", problem, ADMMSettings(), nnls, coarse, progress, " on a dome's facets", stop=behind)
+    except _StoppedEarly as stopped:
+        progress.note(f"orientation pass: a convex dome's slopes fit worse (stopped at iteration {stopped.args[0]}); "
+                      f"the plane fit's are kept")
+        return entry | {"stopped_at": int(stopped.args[0]), "kept": False}
+    residual = relative_residual(problem, result.volume)
+    kept = residual < plane_residual
+    progress.note(f"orientation pass: a convex dome's slopes leave a residual of {residual:.4f} against the plane "
+                  f"fit's {plane_residual:.4f}; " + ("the dome is kept" if kept else "the plane fit's are kept"))
+    entry |= {"stopped_at": None, "residual": residual, "kept": kept}
+    return entry | ({"problem": problem, "record": replace(record, slopes="dome"), "result": result} if kept else {})
+
+
+def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET, max_nnz: int | None = None,
+                     slopes: str = "plane") -> tuple[Problem, orientation.OrientationRecord] | None:
     """``problem`` with ``P`` rebuilt as facets tilted like the surface in ``volume``
     (:mod:`nlospipe.reconstruction.orientation`), read with the default detection of the input's units;
     None when no column is tilted by more than :data:`nlospipe.reconstruction.orientation.TILTED_SLOPE`.
     The data and the weights stay; the active voxels are the first P's within the band around the
-    first solve's surface (:func:`nlospipe.reconstruction.orientation.surface_band`); the column norms are
+    first solve's surface (:func:`nlospipe.reconstruction.orientation.surface_band`); the slopes are the
+    plane fit's (``slopes="plane"``, :func:`nlospipe.reconstruction.orientation.surface_slopes`) or a
+    convex dome's over the band's columns (``"dome"``, :func:`nlospipe.reconstruction.orientation.dome_slopes`);
+    the column norms are
     the new P's, weighted like the first P's (by the noise weights, as :func:`load_problem` does).
     Raises :class:`nlospipe.forward.facets.FacetBudgetError` when the facet P would hold more
     than ``max_nnz`` non-zeros (counted exactly before it is allocated)."""
@@ -777,7 +849,10 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET,
     threshold, relative = default_detection(bool(problem.inputs[0].metadata.get("calibrated_units", True)))
     # the band and the slopes follow the peaks themselves (the pass was measured on them)
     maps = surface_maps(volume, problem.grid, threshold, relative, depth_window_m=0.0)
-    gx, gy = orientation.surface_slopes(maps, problem.grid)
+    if slopes == "dome":
+        gx, gy = orientation.dome_slopes(orientation.band_columns(maps), problem.grid)
+    else:
+        gx, gy = orientation.surface_slopes(maps, problem.grid)
     sloped = np.maximum(np.abs(gx), np.abs(gy)) > orientation.TILTED_SLOPE
     if not sloped.any():
         return None

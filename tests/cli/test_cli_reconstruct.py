@@ -600,7 +600,7 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
     folder, paths = stores
     volume = tmp_path / "v.zarr"
     code, out = run("reconstruct", paths["tilted"], "-o", volume, "--solver", "nnls", "--orientation", "on",
-                    "--noise-model", "poisson", "--max-iter", "10", "--facet-iter", "7")
+                    "--noise-model", "poisson", "--max-iter", "10", "--facet-iter", "7", "--no-dome")
     assert code == 0, out
     assert "orientation pass:" in out and "voxels)" in out
     metadata = open_store(volume).metadata
@@ -639,7 +639,7 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
         def note(self, message):
             self.notes.append(message)
 
-    settings = ReconstructSettings(solver="nnls", orientation="on", noise_model="poisson")
+    settings = ReconstructSettings(solver="nnls", orientation="on", noise_model="poisson", dome=False)
     nnls = NNLSSettings(max_iter=10, facet_max_iter=2)
     need_gb = model_info["operator"]["facet_nnz"] * FACET_BYTES_PER_NNZ / 1e9
     for limit_gb, skipped in ((need_gb * (1 + 1e-6), False), (need_gb * (1 - 1e-6), True)):
@@ -649,6 +649,15 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
                                       progress=NoteCollector(notes))
         assert ("skipped" in problem.info["orientation"]) is skipped
         assert any("orientation pass skipped" in note and "--max-memory" in note for note in notes) is skipped
+    # the dome's P must fit beside the plane fit's: with room for the plane's alone, the plane is
+    # kept, with a note, and the record says the dome was not tried
+    problem = load_problem(paths["tilted"], None, settings)
+    notes = []
+    problem, _, _ = solve_problem(problem, replace(settings, max_memory_gb=need_gb * (1 + 1e-6), dome=True),
+                                  nnls=nnls, progress=NoteCollector(notes))
+    record = problem.info["orientation"]
+    assert record["slopes"] == "plane" and record["dome"] == {"tried": False, "kept": False, "why": "memory budget"}
+    assert any("dome" in note and "memory budget" in note for note in notes)
 
 
 def test_info_says_when_the_orientation_pass_was_skipped(stores, tmp_path):

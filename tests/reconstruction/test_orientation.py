@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 
 from nlospipe.grid import VoxelGrid
-from nlospipe.reconstruction.orientation import resolve_orientation, surface_band, surface_slopes, voxel_slopes
+from nlospipe.reconstruction.orientation import (
+    MAX_SLOPE,
+    dome_slopes,
+    resolve_orientation,
+    surface_band,
+    surface_slopes,
+    voxel_slopes,
+)
 from nlospipe.reconstruction.surface import SurfaceMaps, surface_maps
 
 GRID = VoxelGrid((-0.5, -0.5, 1.5), (0.05, 0.05, 0.01), (200, 20, 20))
@@ -44,6 +51,43 @@ def test_lone_columns_get_no_slope_and_steep_slopes_are_clipped():
     assert gx[5, 5] == 0 and gy[5, 5] == 0
     np.testing.assert_allclose(gx[10:14, 8:12], 1.5)
     np.testing.assert_allclose(gy[10:14, 8:12], 0.0, atol=1e-9)
+
+
+def test_a_disc_gets_a_spheres_slopes_growing_outwards_and_clipped_at_the_outline():
+    """On a disc of radius R = 0.5 m (10 columns) the dome is the sphere of that radius: slope
+    rho / sqrt(R^2 - rho^2) pointing away from the centre (rho to the disc's centre)."""
+    grid = VoxelGrid((-1.0, -1.0, 1.5), (0.05, 0.05, 0.01), (10, 41, 41))
+    yy, xx = np.mgrid[0:41, 0:41]
+    rho = np.hypot(xx - 20, yy - 20) * 0.05
+    disc = rho <= 0.5
+    gx, gy = dome_slopes(disc, grid)
+    assert np.all(gx[~disc] == 0) and np.all(gy[~disc] == 0)
+    assert abs(gx[20, 20]) < 1e-9 and abs(gy[20, 20]) < 1e-9
+    size = np.hypot(gx, gy)
+    # along the x axis through the centre: the sphere's slope, outwards (the grid's distances are
+    # to the columns' edges, so within about half a column of rho)
+    for ix in (22, 25, 28):
+        r = (ix - 20) * 0.05
+        assert gx[20, ix] > 0 and gx[20, 40 - ix] < 0 and abs(gy[20, ix]) < 1e-9
+        expected = [x / np.sqrt(0.5**2 - x**2) for x in (r - 0.025, r + 0.025)]
+        assert expected[0] <= size[20, ix] <= expected[1]
+    assert gx[20, 30] == MAX_SLOPE and gx[20, 10] == -MAX_SLOPE      # the outline: clipped
+    assert np.all(np.diff(gx[20, 20:31]) >= 0)                     # growing towards it
+
+
+def test_each_part_gets_its_own_dome_and_small_parts_none():
+    grid = VoxelGrid((-1.0, -1.0, 1.5), (0.05, 0.05, 0.01), (10, 20, 30))
+    mask = np.zeros((20, 30), bool)
+    mask[5:12, 2:9] = True       # a 7 x 7 square
+    mask[5:12, 15:29] = True     # a 7 x 14 bar: a ridge along x
+    mask[17, 0:3] = True         # 3 columns: too few for a fit
+    gx, gy = dome_slopes(mask, grid)
+    assert np.all(gx[17, 0:3] == 0) and np.all(gy[17, 0:3] == 0)
+    assert abs(gx[8, 5]) < 1e-9 and abs(gy[8, 5]) < 1e-9         # each square's own middle
+    assert gx[8, 8] > 0 > gx[8, 2] and gy[11, 5] > 0 > gy[5, 5]
+    # the bar's middle row is its crest: no slope across it, and along it only near its ends
+    assert np.all(np.abs(gy[8, 15:29]) < 1e-9)
+    assert np.all(np.abs(gx[8, 19:25]) < 1e-9) and gy[11, 22] > 0 > gy[5, 22]
 
 
 def test_every_voxel_takes_its_columns_slope():

@@ -24,8 +24,10 @@ from nlospipe.stores.store import create_store, open_store
 pytestmark = pytest.mark.skipif(not (DEFAULT_DIR / "letters.hdf5").exists(),
                                 reason=f"validation set not found at {DEFAULT_DIR} (it lives in ../shared)")
 
-# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.94 / 0.088 and 0.91 / 0.046
-FLOORS = {"letters": (0.90, 0.11), "boards": (0.86, 0.07)}
+# scene: (recall at 10 cm at least, false-positive rate at most); measured 0.94 / 0.088, 0.91 / 0.046
+# and (with the dome's slopes, which the sphere's data choose; 0.75 / 0.012 without) 0.90 / 0.036
+FLOORS = {"letters": (0.90, 0.11), "boards": (0.86, 0.07), "sphere": (0.86, 0.06)}
+SLOPES = {"letters": "plane", "boards": "plane", "sphere": "dome"}
 
 
 @pytest.fixture(scope="module")
@@ -44,6 +46,12 @@ def test_default_reconstruction_finds_the_objects(imported, tmp_path, scene):
     store = open_store(volume, "volume")
     assert store.metadata["convergence"]["solver"] == "nnls"
     assert store.metadata["model"]["depth_substeps"] == 5
+    passed = store.metadata["model"]["orientation"]
+    assert passed["slopes"] == SLOPES[scene] and passed["dome"]["tried"]
+    # the dome is kept only where it explains the data better than the plane fit
+    assert passed["dome"]["kept"] == (passed["dome"].get("residual", np.inf) < passed["dome"]["plane_residual"])
+    if SLOPES[scene] == "plane":  # clearly behind at a checkpoint: stopped early (measured: at iteration 20)
+        assert passed["dome"]["stopped_at"] is not None
     from nlospipe.stages.evaluate import evaluate
 
     metrics = evaluate(volume, imported[scene])
