@@ -22,8 +22,9 @@ solve's 60).
 
 A second hypothesis for the slopes (session 14): on a curved object the first solve's depth map is
 flat, so the plane fit finds no slope where a sphere's rim needs steep ones. :func:`dome_slopes`
-gives each connected part of the band's columns the slopes of a convex dome over its outline,
-and :func:`nlospipe.reconstruction.problem.solve_problem` solves on those too and keeps the
+gives each connected part of the band's columns the slopes of a convex dome over its outline
+(:func:`dome_hypothesis`: the parts that read flat; a part the plane fit finds tilted keeps its
+plane), and :func:`nlospipe.reconstruction.problem.solve_problem` solves on those too and keeps the
 volume whose residual is the lower (the data choose; the dome's solve stops early at
 :data:`DOME_CHECKPOINTS` where it is clearly behind). On the validation renders the sphere's data
 choose the dome (recall 0.75 -> 0.90) and the other three the plane fit (docs/reconstruct.md,
@@ -87,6 +88,13 @@ depth error of ``--orientation off`` on the validation renders: -0.2, -5.2, -3.8
 boards, tilted, sphere, letters; docs/reconstruct.md item 8)."""
 
 ORIENTATION_MODES = ("auto", "on", "off")
+
+DOME_FLAT_SLOPE = 0.2
+"""A part of the band (:func:`dome_hypothesis`) is domed only where the plane fit tilts its detected
+columns by at most this on average (mean ``|(g_x, g_y)|``): a convex object's depth map reads flat
+in the first solve, a tilted plane's shows its tilt. Measured on the four validation renders
+(parts of at least :data:`MIN_NEIGHBOURS` columns): the tilted board 0.39, the sphere 0.10, the
+boards 0.04 and 0.11, the letters 0.12 and 0.04."""
 
 DOME_CHECKPOINTS = ((20, 1.4), (60, 1.0))
 """``(iteration, factor)``: the dome's facet solve (:func:`dome_slopes`) stops early when, at that
@@ -155,6 +163,29 @@ def dome_slopes(silhouette: np.ndarray, grid: VoxelGrid, min_columns: int = MIN_
         gx[part] = (-size * grad_x / length)[part]
         gy[part] = (-size * grad_y / length)[part]
     return np.clip(gx, -max_slope, max_slope), np.clip(gy, -max_slope, max_slope)
+
+
+def dome_hypothesis(maps: SurfaceMaps, grid: VoxelGrid, plane_gx: np.ndarray, plane_gy: np.ndarray,
+                    flat: float = DOME_FLAT_SLOPE) -> tuple[np.ndarray, np.ndarray, int]:
+    """The slopes ``(g_x, g_y)`` of the dome hypothesis and how many parts it domes: over each
+    connected part (8-neighbours, at least :data:`MIN_NEIGHBOURS` columns) of the band's columns
+    (:func:`band_columns`) whose detected columns the plane fit ``(plane_gx, plane_gy)`` tilts by at
+    most ``flat`` on average, :func:`dome_slopes`; the plane fit's slopes everywhere else."""
+    from scipy import ndimage
+
+    silhouette = band_columns(maps)
+    labels, count = ndimage.label(silhouette, structure=np.ones((3, 3), bool))
+    tilt = np.hypot(plane_gx, plane_gy)
+    flat_parts = np.zeros(silhouette.shape, bool)
+    domed = 0
+    for k in range(1, count + 1):
+        part = labels == k
+        seen = part & maps.detected
+        if part.sum() >= MIN_NEIGHBOURS and seen.any() and float(tilt[seen].mean()) <= flat:
+            flat_parts |= part
+            domed += 1
+    gx, gy = dome_slopes(flat_parts, grid)
+    return np.where(flat_parts, gx, plane_gx), np.where(flat_parts, gy, plane_gy), domed
 
 
 def band_columns(maps: SurfaceMaps, fraction: float = BAND_FRACTION) -> np.ndarray:

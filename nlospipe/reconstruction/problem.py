@@ -788,7 +788,8 @@ def _dome_trial(first_problem: Problem, first_volume: np.ndarray, plane_problem:
     :data:`~nlospipe.reconstruction.orientation.DOME_CHECKPOINTS` where its residual is clearly
     behind the plane's; the dome is kept (``kept``) where it runs to the end and its relative
     residual ``||W P v - W b|| / ||W b||`` is the lower. Returns the record (with ``problem``,
-    ``record`` and ``result`` of the dome where kept), or None where no dome could be built."""
+    ``record`` and ``result`` of the dome where kept); ``tried`` false where no part reads flat
+    (:func:`nlospipe.reconstruction.orientation.dome_hypothesis`) or the dome's P is above the budget."""
     from nlospipe.forward.facets import FacetBudgetError
 
     try:
@@ -798,7 +799,8 @@ def _dome_trial(first_problem: Problem, first_volume: np.ndarray, plane_problem:
                       "slopes are kept")
         return {"tried": False, "kept": False, "why": "memory budget"}
     if oriented is None:
-        return None
+        progress.note("orientation pass: every object reads tilted in the first solve, so no convex dome is tried")
+        return {"tried": False, "kept": False, "why": "no part reads flat"}
     problem, record = oriented
     plane_history = [r.primal_residual for r in plane_result.history]
 
@@ -834,7 +836,8 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET, max_n
     The data and the weights stay; the active voxels are the first P's within the band around the
     first solve's surface (:func:`nlospipe.reconstruction.orientation.surface_band`); the slopes are the
     plane fit's (``slopes="plane"``, :func:`nlospipe.reconstruction.orientation.surface_slopes`) or a
-    convex dome's over the band's columns (``"dome"``, :func:`nlospipe.reconstruction.orientation.dome_slopes`);
+    convex dome's over the parts of the band that read flat (``"dome"``,
+    :func:`nlospipe.reconstruction.orientation.dome_hypothesis`; None where no part does);
     the column norms are
     the new P's, weighted like the first P's (by the noise weights, as :func:`load_problem` does).
     Raises :class:`nlospipe.forward.facets.FacetBudgetError` when the facet P would hold more
@@ -849,10 +852,11 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET, max_n
     threshold, relative = default_detection(bool(problem.inputs[0].metadata.get("calibrated_units", True)))
     # the band and the slopes follow the peaks themselves (the pass was measured on them)
     maps = surface_maps(volume, problem.grid, threshold, relative, depth_window_m=0.0)
+    gx, gy = orientation.surface_slopes(maps, problem.grid)
     if slopes == "dome":
-        gx, gy = orientation.dome_slopes(orientation.band_columns(maps), problem.grid)
-    else:
-        gx, gy = orientation.surface_slopes(maps, problem.grid)
+        gx, gy, domed = orientation.dome_hypothesis(maps, problem.grid, gx, gy)
+        if not domed:  # every part reads tilted: the dome hypothesis is the plane fit's
+            return None
     sloped = np.maximum(np.abs(gx), np.abs(gy)) > orientation.TILTED_SLOPE
     if not sloped.any():
         return None

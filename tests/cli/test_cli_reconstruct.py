@@ -649,15 +649,24 @@ def test_the_orientation_pass_on_request_is_recorded_and_shown(stores, tmp_path)
                                       progress=NoteCollector(notes))
         assert ("skipped" in problem.info["orientation"]) is skipped
         assert any("orientation pass skipped" in note and "--max-memory" in note for note in notes) is skipped
-    # the dome's P must fit beside the plane fit's: with room for the plane's alone, the plane is
-    # kept, with a note, and the record says the dome was not tried
-    problem = load_problem(paths["tilted"], None, settings)
+    # the tilted board reads tilted in the first solve: no dome is tried there
+    problem, _, _ = solve_problem(load_problem(paths["tilted"], None, settings), replace(settings, dome=True),
+                                  nnls=nnls)
+    assert problem.info["orientation"]["dome"] == {"tried": False, "kept": False, "why": "no part reads flat"}
+    # the letters read flat, so a dome is tried; its P must fit beside the plane fit's: with room
+    # for the plane's alone, the plane is kept, with a note, and the record says the dome was not tried
+    plane, _, _ = solve_problem(load_problem(paths["transient"], None, settings), settings, nnls=nnls)
+    need_gb = plane.info["operator"]["facet_nnz"] * FACET_BYTES_PER_NNZ / 1e9
     notes = []
-    problem, _, _ = solve_problem(problem, replace(settings, max_memory_gb=need_gb * (1 + 1e-6), dome=True),
-                                  nnls=nnls, progress=NoteCollector(notes))
+    problem, _, _ = solve_problem(load_problem(paths["transient"], None, settings),
+                                  replace(settings, max_memory_gb=need_gb * (1 + 1e-6), dome=True), nnls=nnls,
+                                  progress=NoteCollector(notes))
     record = problem.info["orientation"]
     assert record["slopes"] == "plane" and record["dome"] == {"tried": False, "kept": False, "why": "memory budget"}
     assert any("dome" in note and "memory budget" in note for note in notes)
+    problem, _, _ = solve_problem(load_problem(paths["transient"], None, settings), replace(settings, dome=True),
+                                  nnls=nnls)
+    assert problem.info["orientation"]["dome"]["tried"]
 
 
 def test_info_says_when_the_orientation_pass_was_skipped(stores, tmp_path):

@@ -6,6 +6,7 @@ import pytest
 from nlospipe.grid import VoxelGrid
 from nlospipe.reconstruction.orientation import (
     MAX_SLOPE,
+    dome_hypothesis,
     dome_slopes,
     resolve_orientation,
     surface_band,
@@ -88,6 +89,27 @@ def test_each_part_gets_its_own_dome_and_small_parts_none():
     # the bar's middle row is its crest: no slope across it, and along it only near its ends
     assert np.all(np.abs(gy[8, 15:29]) < 1e-9)
     assert np.all(np.abs(gx[8, 19:25]) < 1e-9) and gy[11, 22] > 0 > gy[5, 22]
+
+
+def test_the_dome_hypothesis_domes_the_parts_that_read_flat_and_keeps_the_tilted_ones():
+    """A part whose detected columns the plane fit tilts (0.7) keeps the plane fit's slopes; a part
+    that reads flat gets the dome; with no flat part nothing is domed."""
+    depth = np.full((20, 20), np.nan)
+    depth[2:12, 1:8] = 2.0 + 0.7 * np.arange(1, 8)[None, :] * 0.05   # a tilted board
+    depth[4:11, 11:18] = 1.8                                           # a flat-reading blob
+    maps = _maps(depth)
+    plane = surface_slopes(maps, GRID)
+    gx, gy, domed = dome_hypothesis(maps, GRID, *plane)
+    assert domed == 1
+    np.testing.assert_array_equal(gx[:, :9], plane[0][:, :9])
+    np.testing.assert_array_equal(gy[:, :9], plane[1][:, :9])
+    dome = dome_slopes(np.isfinite(depth) & (np.arange(20)[None, :] >= 10), GRID)
+    np.testing.assert_array_equal(gx[:, 10:], dome[0][:, 10:])
+    assert gx[7, 17] > 0.5 and gx[7, 11] < -0.5
+    tilted_only = np.where(np.arange(20)[None, :] < 9, depth, np.nan)
+    maps = _maps(tilted_only)
+    gx, gy, domed = dome_hypothesis(maps, GRID, *surface_slopes(maps, GRID))
+    assert domed == 0
 
 
 def test_every_voxel_takes_its_columns_slope():
