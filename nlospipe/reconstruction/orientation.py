@@ -36,8 +36,10 @@ surface spans depths across one column and sends its light unevenly towards the 
 on the four validation renders (one pass, ``S = 2``; docs/reconstruct.md): tilted went from
 0.65 / 0.135 (recall at 10 cm / false positives) to 0.79 / 0.090, with the signed median depth
 error -5.2 to -3.0 cm. Boards and letters gained recall (0.87 to 0.93, 0.94 to 0.96) and false
-positives (0.075 to 0.097, 0.118 to 0.138); sphere 0.78 / 0.017 became 0.80 / 0.019. A pass
-where no column has a slope is skipped (it would only add the facets' cosines and samples). The window, jump and
+positives (0.075 to 0.097, 0.118 to 0.138); sphere 0.78 / 0.017 became 0.80 / 0.019. Until
+session 14 a pass where no column has a slope was skipped (then it only added the facets' cosines
+and samples); since the band, the footprints and the 200 iterations it runs anyway, on facets
+facing the wall (our own simulated sphere on a 1 cm rig: recall 0.19 -> 0.40). The window, jump and
 clip were chosen on the same renders (a 5 x 5 window with a 15 cm jump left tilted unchanged), so those
 numbers are not an independent test of these constants. The band and the 200 iterations (session 7)
 took the sum of recall minus false positives over the four scenes from 3.14 to 3.32 (tilted
@@ -96,6 +98,12 @@ in the first solve, a tilted plane's shows its tilt. Measured on the four valida
 (parts of at least :data:`MIN_NEIGHBOURS` columns): the tilted board 0.39, the sphere 0.10, the
 boards 0.04 and 0.11, the letters 0.12 and 0.04."""
 
+DOME_MARGIN = 0.9
+"""The dome is kept only where its final relative residual is below this fraction of the plane
+fit's: the plane fit stays the default unless the data clearly prefer the dome (the validation
+sphere: 0.060 against 0.083, a ratio of 0.72; on short or noisy solves of flat boards the two
+came within 1-2 % of each other either way)."""
+
 DOME_CHECKPOINTS = ((20, 1.4), (60, 1.0))
 """``(iteration, factor)``: the dome's facet solve (:func:`dome_slopes`) stops early when, at that
 iteration, its residual exceeds ``factor`` times the plane solve's at the same iteration. Measured
@@ -103,7 +111,7 @@ on the four validation renders (relative residual at iterations 30 / 60, plane a
 sphere 0.097 / 0.086 against 0.108 / 0.074 (the dome behind at 30, ahead from 40 on, 0.057
 against 0.083 at the end), boards 0.090 / 0.070 against 0.157 / 0.131, tilted 0.075 / 0.055
 against 0.125 / 0.099, letters 0.153 / 0.145 against 0.279 / 0.241. The checkpoints only save
-time: the dome is kept only where its final residual is the lower."""
+time: the dome is kept only where its final residual is clearly the lower (:data:`DOME_MARGIN`)."""
 
 
 def surface_slopes(maps: SurfaceMaps, grid: VoxelGrid, window: int = WINDOW, max_jump_m: float = MAX_JUMP_M,

@@ -82,7 +82,7 @@ class ReconstructSettings:
     time-resolved transient with the sparse linear-kernel operator); ``dome`` lets that pass (with
     NNLS) also solve on the slopes of a convex dome over each object
     (:func:`nlospipe.reconstruction.orientation.dome_slopes`) and keep that volume where its
-    residual is the lower (:func:`solve_problem`)."""
+    residual is clearly the lower (:func:`solve_problem`)."""
 
     voxel_size_m: float | None = strict.field_spec(None, unit="m", lo=0.001, hi=1.0, doc="voxel edge (None: the rig's)")
     pixel_bin: int = strict.field_spec(0, lo=0, hint="0: auto", doc="N x N pixels binned into one wall patch (0: auto)")
@@ -756,8 +756,8 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
         problem.info["orientation"] = {"skipped": f"needs {need_gb:.2f} GB", "first_solve": first}
         return problem, result, method
     if oriented is None:
-        progress.note("orientation pass: no column of the first solve is tilted; its volume is kept")
-        problem.info["orientation"] = {"skipped": "no tilted column", "first_solve": first}
+        progress.note("orientation pass: the first solve found no surface to orient; its volume is kept")
+        problem.info["orientation"] = {"skipped": "no surface", "first_solve": first}
         return problem, result, method
     first_problem, first_volume = problem, result.volume
     problem, record = oriented
@@ -787,7 +787,8 @@ def _dome_trial(first_problem: Problem, first_volume: np.ndarray, plane_problem:
     plane fit's solve (``plane_problem``, ``plane_result``). The dome's solve stops at the
     :data:`~nlospipe.reconstruction.orientation.DOME_CHECKPOINTS` where its residual is clearly
     behind the plane's; the dome is kept (``kept``) where it runs to the end and its relative
-    residual ``||W P v - W b|| / ||W b||`` is the lower. Returns the record (with ``problem``,
+    residual ``||W P v - W b|| / ||W b||`` is below :data:`~nlospipe.reconstruction.orientation.DOME_MARGIN`
+    times the plane's. Returns the record (with ``problem``,
     ``record`` and ``result`` of the dome where kept); ``tried`` false where no part reads flat
     (:func:`nlospipe.reconstruction.orientation.dome_hypothesis`) or the dome's P is above the budget."""
     from nlospipe.forward.facets import FacetBudgetError
@@ -821,7 +822,7 @@ def _dome_trial(first_problem: Problem, first_volume: np.ndarray, plane_problem:
                       f"the plane fit's are kept")
         return entry | {"stopped_at": int(stopped.args[0]), "kept": False}
     residual = relative_residual(problem, result.volume)
-    kept = residual < plane_residual
+    kept = residual < orientation.DOME_MARGIN * plane_residual
     progress.note(f"orientation pass: a convex dome's slopes leave a residual of {residual:.4f} against the plane "
                   f"fit's {plane_residual:.4f}; " + ("the dome is kept" if kept else "the plane fit's are kept"))
     entry |= {"stopped_at": None, "residual": residual, "kept": kept}
@@ -832,7 +833,10 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET, max_n
                      slopes: str = "plane") -> tuple[Problem, orientation.OrientationRecord] | None:
     """``problem`` with ``P`` rebuilt as facets tilted like the surface in ``volume``
     (:mod:`nlospipe.reconstruction.orientation`), read with the default detection of the input's units;
-    None when no column is tilted by more than :data:`nlospipe.reconstruction.orientation.TILTED_SLOPE`.
+    None when the band holds no voxel (the first solve found no surface) or, for the dome, when no
+    part reads flat. A pass where no column is tilted still runs, on facets facing the wall: its
+    band, its facets' footprints and its 200 iterations are more than the first solve's
+    (docs/reconstruct.md, item 9).
     The data and the weights stay; the active voxels are the first P's within the band around the
     first solve's surface (:func:`nlospipe.reconstruction.orientation.surface_band`); the slopes are the
     plane fit's (``slopes="plane"``, :func:`nlospipe.reconstruction.orientation.surface_slopes`) or a
@@ -858,19 +862,20 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET, max_n
         if not domed:  # every part reads tilted: the dome hypothesis is the plane fit's
             return None
     sloped = np.maximum(np.abs(gx), np.abs(gy)) > orientation.TILTED_SLOPE
-    if not sloped.any():
-        return None
     first = problem.geometry
     band = orientation.surface_band(maps, problem.grid)
     geom = replace(first, active=first.active_mask() & band)
-    slopes = orientation.voxel_slopes(gx, gy, problem.grid, geom.active_indices())
+    if not geom.active_mask().any():
+        return None
+    voxel_slopes = orientation.voxel_slopes(gx, gy, problem.grid, geom.active_indices())
     with progress.task("building P of facets", total=1) as advance:
-        p_op = SparseTransport(build_facet_sparse(geom, slopes, FACET_SAMPLES, max_nnz=max_nnz), oshape=geom.oshape,
-                               ishape=geom.ishape)
+        p_op = SparseTransport(build_facet_sparse(geom, voxel_slopes, FACET_SAMPLES, max_nnz=max_nnz),
+                               oshape=geom.oshape, ishape=geom.ishape)
         advance(1)
     data_op = p_op if problem.data_weights is None else Compose([Multiply(p_op.oshape, problem.data_weights), p_op])
-    record = orientation.OrientationRecord(int(sloped.sum()), float(np.abs(gx[sloped]).mean()),
-                                           float(np.abs(gy[sloped]).mean()), FACET_SAMPLES, time.perf_counter() - t0,
+    mean_x, mean_y = ((float(np.abs(gx[sloped]).mean()), float(np.abs(gy[sloped]).mean())) if sloped.any()
+                      else (0.0, 0.0))
+    record = orientation.OrientationRecord(int(sloped.sum()), mean_x, mean_y, FACET_SAMPLES, time.perf_counter() - t0,
                                            int(first.active_mask().sum()), int(geom.active_mask().sum()))
     info = dict(problem.info)
     info["operator"] = {**info.get("operator", {}), "facet_nnz": int(p_op.matrix.nnz)}

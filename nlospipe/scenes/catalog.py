@@ -13,6 +13,7 @@ small test rig; the letters keep the paper's 0.75 m depth gap on every box deep 
                (a Lambertian stand-in for a retro-reflective patch; no specular lobe)
 ``tilted``     a board slanted 30 degrees about the vertical axis
 ``heightfield`` a smooth random height field (three sinusoids, seeded)
+``sphere``     a sphere of albedo 0.8 and radius 0.13 x box width, its front at 0.15 of the box depth
 ``empty``      nothing: every measurement is noise and ambient light
 =============  ============================================================================
 """
@@ -25,9 +26,9 @@ import numpy as np
 
 from nlospipe import streams
 from nlospipe.errors import SettingsError
-from nlospipe.scenes.surfaces import HeightField, Rectangle
+from nlospipe.scenes.surfaces import HeightField, Rectangle, Sphere
 
-SCENES = ("letters", "albedo", "albedo_depth", "mirror", "tilted", "heightfield", "empty")
+SCENES = ("letters", "albedo", "albedo_depth", "mirror", "tilted", "heightfield", "sphere", "empty")
 
 LETTER_DEPTH_GAP_M = 0.75
 """Depth between the L and the F (paper Fig. 8: 0.75 m true)."""
@@ -129,6 +130,10 @@ def build_scene(name: str, box_lo, box_hi, seed: int = 0) -> list:
         depth, gradient = _sinusoid_field(box, streams.stream(seed, streams.HEIGHT_FIELD))
         (x0, y0), (x1, y1) = box.at(0.15, 0.15), box.at(0.85, 0.85)
         return [HeightField(x0, x1, y0, y1, depth, gradient, 0.8)]
+    if name == "sphere":
+        radius = 0.13 * min(width, float(box.size[1]))
+        xc, yc = box.at(0.5, 0.5)
+        return [Sphere(xc, yc, box.depth(0.15) + radius, radius, 0.8)]
     if name == "empty":
         return []
     raise SettingsError(f"unknown scene {name!r}; choose one of: {', '.join(SCENES)}")

@@ -108,3 +108,36 @@ class HeightField:
         normals = np.stack([gx, gy, -np.ones_like(gx)], axis=1) / stretch[:, None]
         points = np.stack([x, y, depth], axis=1)
         return SurfaceSamples(points, normals, cell * stretch, np.full(x.shape, float(self.albedo)))
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """The half of a sphere (centre ``(x, y, depth_m)``, radius ``radius_m``) that faces the wall.
+
+    Sampled uniformly in area: with ``theta`` the angle from the direction towards the wall and
+    ``phi`` the angle about it, ``u = cos(theta)`` in ``[0, 1]`` and ``phi`` in ``[0, 2 pi)`` are
+    jittered on a grid of about ``spacing_m`` by ``spacing_m`` cells, each carrying the area
+    ``R^2 du dphi``; the point is ``c + R n`` with the outward normal
+    ``n = (sin(theta) cos(phi), sin(theta) sin(phi), -cos(theta))``. Its rim is seen edge-on
+    from the wall (the normal there lies in the wall's plane), which is what makes a sphere
+    hard to reconstruct: the far half sends no light to the wall and is left out.
+    """
+
+    x: float
+    y: float
+    depth_m: float
+    radius_m: float
+    albedo: float = 0.8
+
+    def sample(self, spacing_m: float, rng: np.random.Generator, wall_normal: np.ndarray) -> SurfaceSamples:
+        radius = float(self.radius_m)
+        count_u = max(1, int(np.ceil(radius / spacing_m)))
+        count_phi = max(3, int(np.ceil(2 * np.pi * radius / spacing_m)))
+        iu, iphi = np.meshgrid(np.arange(count_u), np.arange(count_phi), indexing="ij")
+        u = (iu.ravel() + rng.random(iu.size)) / count_u
+        phi = 2 * np.pi * (iphi.ravel() + rng.random(iphi.size)) / count_phi
+        sin_theta = np.sqrt(np.maximum(1.0 - u * u, 0.0))
+        normals = np.stack([sin_theta * np.cos(phi), sin_theta * np.sin(phi), -u], axis=1)
+        points = np.array([self.x, self.y, self.depth_m]) + radius * normals
+        area = radius**2 * (1.0 / count_u) * (2 * np.pi / count_phi)
+        return SurfaceSamples(points, normals, np.full(u.shape, area), np.full(u.shape, float(self.albedo)))

@@ -4,7 +4,10 @@ The surfaces are sampled densely (1/8 voxel spacing, independent of the simulati
 samples) and binned into the grid's (y, x) columns:
 
 * ``coverage`` (ny, nx): projected surface area in the column / column area (dx dy),
-  counting only the front-most surface (samples within one voxel depth of the nearest);
+  counting only the front-most surface: the column's samples sorted by depth up to the first
+  gap deeper than one voxel edge ``dz`` (a continuous sheet, however steep, stays whole: a
+  sphere's column near its rim spans more than one voxel in depth; a surface behind another
+  is cut off by the gap between them);
 * ``depth_m`` (ny, nx): area-weighted mean depth of that front surface where
   ``coverage >= 0.5``, NaN elsewhere (an empty column);
 * ``albedo`` (ny, nx): its area-weighted mean albedo, 0 where empty;
@@ -21,6 +24,22 @@ from nlospipe.scenes.surfaces import SurfaceSamples
 
 OCCUPIED_COVERAGE = 0.5
 """A column is truly occupied when at least this fraction of it is covered."""
+
+
+def _front_sheet(column: np.ndarray, z: np.ndarray, gap: float) -> np.ndarray:
+    """Which samples belong to their column's front-most sheet: sorted by depth within each
+    column, those before the first step between consecutive depths larger than ``gap``."""
+    order = np.lexsort((z, column))
+    col, depth = column[order], z[order]
+    new_column = np.r_[True, col[1:] != col[:-1]]
+    jump = np.r_[False, np.diff(depth) > gap] & ~new_column
+    # gaps seen so far within the column: the running count restarted at each column's first sample
+    seen = np.cumsum(jump)
+    start = np.maximum.accumulate(np.where(new_column, np.arange(col.size), 0))
+    before = seen - seen[start]
+    front = np.empty(col.size, bool)
+    front[order] = before == 0
+    return front
 
 
 def ground_truth(surfaces: list, grid: VoxelGrid, seed: int = 0) -> dict[str, np.ndarray]:
@@ -45,9 +64,7 @@ def ground_truth(surfaces: list, grid: VoxelGrid, seed: int = 0) -> dict[str, np
     projected = samples.area_m2[inside] * np.abs(samples.normals[inside, 2])
     rho = samples.albedo[inside]
     column = iy * nx + ix
-    nearest = np.full(ny * nx, np.inf)
-    np.minimum.at(nearest, column, z)
-    front = z <= nearest[column] + dz
+    front = _front_sheet(column, z, dz)
     area = np.bincount(column[front], projected[front], ny * nx)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_depth = np.bincount(column[front], projected[front] * z[front], ny * nx) / area

@@ -705,3 +705,18 @@ def test_a_rig_in_millimetres_is_caught_at_capture_and_refused_at_reconstruct(tm
     code, out = run("reconstruct", tmp_path / "c.zarr", "--calibration", tmp_path / "C.zarr", "-o", tmp_path / "v.zarr")
     assert code == 1 and "no path through the hidden-volume box lands in the data's time window" in out, out
     assert "the data cover 22.44-87.78 ns" in out and not (tmp_path / "v.zarr").exists()
+
+
+def test_the_pass_runs_on_facets_facing_the_wall_where_no_column_is_tilted(tmp_path):
+    """A flat board facing the wall gives no column a slope; the pass still solves on its band (on
+    facets facing the wall), which is more than the first solve (docs/reconstruct.md item 9)."""
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem, solve_problem
+
+    path = tmp_path / "albedo.zarr"
+    assert run("simulate", "transient", "--rig", SMALL, "--scene", "albedo", "-o", path)[0] == 0
+    settings = ReconstructSettings(solver="nnls", orientation="on", noise_model="poisson")
+    problem, result, _ = solve_problem(load_problem(path, None, settings), settings)
+    record = problem.info["orientation"]
+    assert "skipped" not in record and record["sloped_columns"] == 0
+    assert record["mean_abs_slope_x"] == record["mean_abs_slope_y"] == 0.0
+    assert 0 < record["band_voxels"] < record["first_voxels"] and problem.info["operator"]["facet_nnz"] > 0

@@ -12,6 +12,7 @@ import pytest
 
 from nlospipe.reconstruction.backprojection import filtered_backprojection
 from nlospipe.reconstruction.metrics import compare
+from nlospipe.reconstruction.orientation import DOME_MARGIN
 from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
 from nlospipe.reconstruction.surface import surface_maps, volume_detection
 from nlospipe.scenes.stored_truth import truth_for
@@ -48,8 +49,9 @@ def test_default_reconstruction_finds_the_objects(imported, tmp_path, scene):
     assert store.metadata["model"]["depth_substeps"] == 5
     passed = store.metadata["model"]["orientation"]
     assert passed["slopes"] == SLOPES[scene] and passed["dome"]["tried"]
-    # the dome is kept only where it explains the data better than the plane fit
-    assert passed["dome"]["kept"] == (passed["dome"].get("residual", np.inf) < passed["dome"]["plane_residual"])
+    # the dome is kept only where it explains the data clearly better than the plane fit
+    assert passed["dome"]["kept"] == (passed["dome"].get("residual", np.inf)
+                                      < DOME_MARGIN * passed["dome"]["plane_residual"])
     if SLOPES[scene] == "plane":  # clearly behind at a checkpoint: stopped early (measured: at iteration 20)
         assert passed["dome"]["stopped_at"] is not None
     from nlospipe.stages.evaluate import evaluate
