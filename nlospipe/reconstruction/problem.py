@@ -782,8 +782,8 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
 
 def _dome_trial(first_problem: Problem, first_volume: np.ndarray, plane_problem: Problem, plane_result,
                 nnls: NNLSSettings, coarse, progress, max_nnz: int | None) -> dict | None:
-    """The orientation pass once more on the slopes of a convex dome over each object
-    (:func:`nlospipe.reconstruction.orientation.dome_slopes`, over the band's columns), against the
+    """The orientation pass once more on the slopes of a convex dome over each part of the band that
+    reads flat (:func:`nlospipe.reconstruction.orientation.dome_hypothesis`), against the
     plane fit's solve (``plane_problem``, ``plane_result``). The dome's solve stops at the
     :data:`~nlospipe.reconstruction.orientation.DOME_CHECKPOINTS` where its residual is clearly
     behind the plane's; the dome is kept (``kept``) where it runs to the end and its relative
