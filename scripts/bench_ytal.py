@@ -113,7 +113,11 @@ def main() -> None:
         for method in ("bp", "fbp"):
             # each in a fresh process, as nlospipe's bench runs each of its configurations
             child = subprocess.run([sys.executable, __file__, str(args.folder), "--one", scene, method],
-                                   check=True, capture_output=True, text=True)
+                                   capture_output=True, text=True)
+            if child.returncode != 0:  # the child's own message, last line last (the bench shows that one)
+                sys.stderr.write(child.stderr)
+                cause = (child.stderr.strip().splitlines() or [f"exit status {child.returncode}"])[-1]
+                raise SystemExit(f"y-tal failed on {scene} {method}: {cause}")
             row = json.loads(child.stdout.strip().splitlines()[-1])
             rows.append(row)
             print(f"{scene:8s} {method:4s} {row['seconds']:6.1f} s (warm {row['seconds_warm']:.1f} s)  recall "
