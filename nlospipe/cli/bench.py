@@ -143,6 +143,7 @@ def _validation(output: Path, configs: str | None, scenes: str | None, folder: P
                           f"{p['recall_10cm']:.2f}", f"{p['false_positive_rate']:.3f}",
                           f"{p['oracle_recall_10cm']:.2f}", f"{p['oracle_false_positive_rate']:.3f}")
         console.print(peers)
+    if result.ratios:
         ratios = Table(title="time of default (model + solve) over y-tal's (solve), cold to cold and warm to warm")
         for column in ("scene", "default cold s", "default warm s", "/ bp cold", "/ bp warm", "/ fbp cold",
                        "/ fbp warm"):
