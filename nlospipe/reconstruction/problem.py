@@ -868,7 +868,8 @@ def oriented_problem(problem: Problem, volume: np.ndarray, progress=QUIET, max_n
     if not geom.active_mask().any():
         return None
     voxel_slopes = orientation.voxel_slopes(gx, gy, problem.grid, geom.active_indices())
-    with progress.task("building P of facets", total=1) as advance:
+    with progress.task("building P of a dome's facets" if slopes == "dome" else "building P of facets",
+                       total=1) as advance:
         p_op = SparseTransport(build_facet_sparse(geom, voxel_slopes, FACET_SAMPLES, max_nnz=max_nnz),
                                oshape=geom.oshape, ishape=geom.ishape)
         advance(1)
