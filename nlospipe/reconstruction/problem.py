@@ -134,6 +134,18 @@ def time_blur_matrix(time_ns: np.ndarray, fwhm_ns: float) -> np.ndarray:
     return g / g.sum(axis=0, keepdims=True)
 
 
+def prior_level(whiten: float, scale: float) -> float:
+    """``delta = (whiten scale)^2``, the prior level of the whitened data terms (:func:`whitening`,
+    :func:`transient_metric`); refused, naming ``--whiten``, where it under- or overflows."""
+    level = float(whiten) * float(scale)
+    delta = level * level  # (not level ** 2: Python's power raises on overflow, the product gives inf)
+    if not (math.isfinite(delta) and delta > 0):
+        raise SettingsError(f"--whiten {whiten:g}: its prior level ({whiten:g} x the correlation matrix's norm, "
+                            f"squared) is {delta:g} in floating point; choose a value near the default "
+                            f"{ReconstructSettings().whiten:g}")
+    return delta
+
+
 def whitening(correlation: np.ndarray, relative: float) -> tuple[np.ndarray, np.ndarray]:
     """The whitened correlation ``W C`` and the map ``W`` for ``min ||W (C P v - h)||^2``.
 
@@ -148,7 +160,7 @@ def whitening(correlation: np.ndarray, relative: float) -> tuple[np.ndarray, np.
     u, s, vt = np.linalg.svd(np.asarray(correlation, np.float64), full_matrices=False)
     keep = s > s[0] * 1e-12
     u, s, vt = u[:, keep], s[keep], vt[keep]
-    w = 1.0 / np.sqrt(s**2 + (relative * s[0]) ** 2)
+    w = 1.0 / np.sqrt(s**2 + prior_level(relative, s[0]))
     return (s * w)[:, None] * vt, w[:, None] * u.T
 
 
@@ -209,7 +221,7 @@ def transient_time_model(source: Store, settings: ReconstructSettings, rig: Rig,
         if settings.whiten <= 0:
             raise SettingsError("--time-model weighted needs --whiten > 0 (its prior level)")
         metric = transient_metric(source.array("noise_gain"), response,
-                                  (settings.whiten * float(source.metadata["correlation_norm"])) ** 2)
+                                  prior_level(settings.whiten, float(source.metadata["correlation_norm"])))
         return TimeModel(name, metric @ response[:, bins], metric)
     if name == "blur":
         fwhm = settings.time_blur_fwhm_ns

@@ -473,6 +473,23 @@ def test_bad_options_are_named(stores):
         assert code == 1 and words in out, out
 
 
+def test_a_whiten_whose_prior_level_under_or_overflows_is_refused_before_any_volume(stores, tmp_path):
+    """Regression (found by the fuzz test): --whiten 1e200 on a capture wrote a volume of NaN residual
+    after 0 iterations, and on a pre-factored transient raised an OverflowError; 1e-200 silently
+    meant no whitening. Both data terms now refuse it, naming the flag."""
+    folder, paths = stores
+    prefactored = tmp_path / "prefactored.zarr"
+    assert run("prefactor", paths["capture"], "--calibration", paths["calib"], "-o", prefactored,
+               "--method", "tikhonov")[0] == 0
+    for source, extra in ((paths["capture"], ("--calibration", paths["calib"])), (prefactored, ())):
+        for value, word in (("1e200", "inf"), ("1e-200", "is 0 in floating point")):
+            code, out = run("reconstruct", source, *extra, "-o", tmp_path / "v.zarr", "--whiten", value,
+                            "--max-iter", "1", "--irl1-rounds", "1")
+            said = " ".join(out.split())
+            assert code == 1 and "--whiten" in said and word in said and "Traceback" not in out, out
+            assert not (tmp_path / "v.zarr").exists()
+
+
 def test_evaluate_needs_ground_truth(stores):
     folder, paths = stores
     volume = folder / "volume-t.zarr"
