@@ -25,7 +25,8 @@ flat, so the plane fit finds no slope where a sphere's rim needs steep ones. :fu
 gives each connected part of the band's columns the slopes of a convex dome over its outline
 (:func:`dome_hypothesis`: the parts that read flat; a part the plane fit finds tilted keeps its
 plane), and :func:`nlospipe.reconstruction.problem.solve_problem` solves on those too and keeps the
-volume whose residual is the lower (the data choose; the dome's solve stops early at
+dome's volume where its residual is clearly the lower (:data:`DOME_MARGIN`; the data choose; the
+dome's solve stops early at
 :data:`DOME_CHECKPOINTS` where it is clearly behind). On the validation renders the sphere's data
 choose the dome (recall 0.75 -> 0.90) and the other three the plane fit (docs/reconstruct.md,
 item 9).
@@ -101,16 +102,18 @@ boards 0.04 and 0.11, the letters 0.12 and 0.04."""
 DOME_MARGIN = 0.9
 """The dome is kept only where its final relative residual is below this fraction of the plane
 fit's: the plane fit stays the default unless the data clearly prefer the dome (the validation
-sphere: 0.060 against 0.083, a ratio of 0.72; on short or noisy solves of flat boards the two
-came within 1-2 % of each other either way)."""
+sphere: 0.060 against 0.083, a ratio of 0.72; after two facet iterations on the small rig's flat
+albedo and mirror boards the dome came out 1.2 % and 1.1 % lower, which a lower residual alone
+would have taken)."""
 
 DOME_CHECKPOINTS = ((20, 1.4), (60, 1.0))
 """``(iteration, factor)``: the dome's facet solve (:func:`dome_slopes`) stops early when, at that
 iteration, its residual exceeds ``factor`` times the plane solve's at the same iteration. Measured
-on the four validation renders (relative residual at iterations 30 / 60, plane against dome): the
-sphere 0.097 / 0.086 against 0.108 / 0.074 (the dome behind at 30, ahead from 40 on, 0.057
-against 0.083 at the end), boards 0.090 / 0.070 against 0.157 / 0.131, tilted 0.075 / 0.055
-against 0.125 / 0.099, letters 0.153 / 0.145 against 0.279 / 0.241. The checkpoints only save
+on the four validation renders (relative residual at iterations 20 / 60, plane against dome): the
+sphere 0.113 / 0.086 against 0.147 / 0.078 (the dome 1.30 times behind at 20, ahead at 60,
+0.060 against 0.083 at the end), boards 0.107 / 0.070 against 0.185 / 0.135, tilted
+0.096 / 0.055 against 0.148 / 0.102, letters 0.162 / 0.145 against 0.301 / 0.238 (the dome over
+the band's columns of every part, scratch ``/tmp/s14/dome.py``). The checkpoints only save
 time: the dome is kept only where its final residual is clearly the lower (:data:`DOME_MARGIN`)."""
 
 
@@ -266,7 +269,7 @@ class OrientationRecord:
     first_voxels: int = 0
     band_voxels: int = 0
     slopes: str = "plane"
-    """Where the slopes came from: ``plane`` (:func:`surface_slopes`) or ``dome`` (:func:`dome_slopes`)."""
+    """Where the slopes came from: ``plane`` (:func:`surface_slopes`) or ``dome`` (:func:`dome_hypothesis`)."""
 
     def to_dict(self) -> dict:
         return {"sloped_columns": self.sloped_columns, "mean_abs_slope_x": self.mean_abs_slope_x,

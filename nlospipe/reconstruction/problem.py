@@ -783,17 +783,14 @@ def solve_problem(problem: Problem, settings: ReconstructSettings, solver: ADMMS
         left = budget - problem.info["operator"]["facet_nnz"]  # the plane's P stays held meanwhile
         dome = _dome_trial(first_problem, first_volume, problem, result, facet_nnls, coarse, progress,
                            max(int(left), 0) if math.isfinite(left) else None)
-    if dome is not None and dome["kept"]:
+    if dome is not None and dome["kept"]:  # only a kept dome carries its problem, record and result
         problem, record, result = dome.pop("problem"), dome.pop("record"), dome.pop("result")
-    elif dome is not None:
-        for key in ("problem", "record", "result"):
-            dome.pop(key, None)
     problem.info["orientation"] = record.to_dict() | {"first_solve": first} | ({"dome": dome} if dome else {})
     return problem, result, method
 
 
 def _dome_trial(first_problem: Problem, first_volume: np.ndarray, plane_problem: Problem, plane_result,
-                nnls: NNLSSettings, coarse, progress, max_nnz: int | None) -> dict | None:
+                nnls: NNLSSettings, coarse, progress, max_nnz: int | None) -> dict:
     """The orientation pass once more on the slopes of a convex dome over each part of the band that
     reads flat (:func:`nlospipe.reconstruction.orientation.dome_hypothesis`), against the
     plane fit's solve (``plane_problem``, ``plane_result``). The dome's solve stops at the
