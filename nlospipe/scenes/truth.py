@@ -11,7 +11,9 @@ samples) and binned into the grid's (y, x) columns:
 * ``depth_m`` (ny, nx): area-weighted mean depth of that front surface where
   ``coverage >= 0.5``, NaN elsewhere (an empty column);
 * ``albedo`` (ny, nx): its area-weighted mean albedo, 0 where empty;
-* ``occupancy`` (nz, ny, nx): projected area inside each voxel / (dx dy), clipped to 1.
+* ``occupancy`` (nz, ny, nx): projected area inside each voxel / (dx dy), clipped to 1;
+* ``reflectance`` (nz, ny, nx): ``occupancy`` times the mean albedo of the surface inside the voxel
+  (the true volume ``v`` in albedo-area units, partly covered columns included).
 """
 
 from __future__ import annotations
@@ -53,8 +55,10 @@ def ground_truth(surfaces: list, grid: VoxelGrid, seed: int = 0) -> dict[str, np
     albedo = np.zeros((ny, nx), np.float32)
     coverage = np.zeros((ny, nx), np.float32)
     occupancy = np.zeros((nz, ny, nx), np.float32)
+    reflectance = np.zeros((nz, ny, nx), np.float32)
     if samples.count == 0:
-        return {"depth_m": depth, "albedo": albedo, "coverage": coverage, "occupancy": occupancy}
+        return {"depth_m": depth, "albedo": albedo, "coverage": coverage, "occupancy": occupancy,
+                "reflectance": reflectance}
     ix = np.rint((samples.points[:, 0] - ox) / dx).astype(int)
     iy = np.rint((samples.points[:, 1] - oy) / dy).astype(int)
     iz = np.rint((samples.points[:, 2] - oz) / dz).astype(int)
@@ -74,5 +78,10 @@ def ground_truth(surfaces: list, grid: VoxelGrid, seed: int = 0) -> dict[str, np
     depth[occupied] = mean_depth.reshape(ny, nx)[occupied]
     albedo[occupied] = mean_albedo.reshape(ny, nx)[occupied]
     voxel = (iz * ny + iy) * nx + ix
-    occupancy[:] = np.minimum(1.0, np.bincount(voxel, projected, nz * ny * nx) / (dx * dy)).reshape(nz, ny, nx)
-    return {"depth_m": depth, "albedo": albedo, "coverage": coverage, "occupancy": occupancy}
+    voxel_area = np.bincount(voxel, projected, nz * ny * nx)
+    occupancy[:] = np.minimum(1.0, voxel_area / (dx * dy)).reshape(nz, ny, nx)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        voxel_albedo = np.where(voxel_area > 0, np.bincount(voxel, projected * rho, nz * ny * nx) / voxel_area, 0.0)
+    reflectance[:] = occupancy * voxel_albedo.reshape(nz, ny, nx)
+    return {"depth_m": depth, "albedo": albedo, "coverage": coverage, "occupancy": occupancy,
+            "reflectance": reflectance}
