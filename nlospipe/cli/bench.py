@@ -123,14 +123,15 @@ def _validation(output: Path, configs: str | None, scenes: str | None, folder: P
     console = Console(stderr=False, width=160, highlight=False)
     table = Table(title=f"nlospipe bench validation on {result.machine}")
     for column in ("scene", "config", "solver", "model s", "solve s", "peak MB", "recall 10 cm", "false pos",
-                   "signed median m", "oracle recall", "oracle false pos"):
+                   "of them far", "signed median m", "oracle recall", "oracle false pos"):
         table.add_column(column, justify="right")
     fmt = lambda v, spec: "-" if v is None or v != v else format(v, spec)  # noqa: E731
     for row in result.rows:
         m = row["metrics"]
         table.add_row(row["scene"], row["config"], row["solver"], fmt(row["seconds_model"], ".1f"),
                       fmt(row["seconds_solve"], ".1f"), fmt(row["peak_rss_mb"], ".0f"), fmt(m["recall_10cm"], ".2f"),
-                      fmt(m["false_positive_rate"], ".3f"), fmt(m["depth_signed_median_m"], "+.3f"),
+                      fmt(m["false_positive_rate"], ".3f"), fmt(m.get("false_positive_far_rate"), ".3f"),
+                      fmt(m["depth_signed_median_m"], "+.3f"),
                       fmt(m["oracle_recall_10cm"], ".2f"), fmt(m["oracle_false_positive_rate"], ".3f"))
     console.print(table)
     if result.peers:

@@ -3,7 +3,8 @@
 Per (x, y) column of the volume's grid, the truth gives a depth (NaN: empty) and an albedo; the
 volume is read as a surface (:mod:`nlospipe.reconstruction.surface`). :func:`compare` returns the
 metrics ``evaluate`` prints: ``recall_10cm`` (occupied columns detected within
-:data:`GOOD_DEPTH_M`), ``false_positive_rate`` (empty columns detected), the depth errors
+:data:`GOOD_DEPTH_M`), ``false_positive_rate`` (empty columns detected) and its two parts
+(:func:`outline_columns`: beside the object, or away from it), the depth errors
 (:data:`DEPTH_KEYS`), the signed median, edges and albedo; :func:`agreement` compares two volumes.
 """
 
@@ -21,6 +22,25 @@ DEPTH_KEYS = ("depth_mean_m", "depth_median_m", "depth_p90_m", "depth_bias_m", "
 
 GOOD_DEPTH_M = 0.10
 """A detected occupied column counts towards ``recall_10cm`` when its depth error is at most this."""
+
+
+def outline_columns(coverage: np.ndarray) -> np.ndarray:
+    """The columns (ny, nx) a true surface covers in part or in whole, and the columns beside them
+    (8-neighbourhood): where a detection one column too wide lands.
+
+    A 5 cm column that an edge crosses holds the surface in part; one whose centre the surface
+    misses counts as empty, and so does its neighbour outside the object. Detected, both are false
+    positives of the outline (the object drawn one column too wide), not phantom surfaces. On the
+    default validation volumes all but 2-11 of the 19-73 false-positive columns of each scene lie
+    there (docs/benchmarks.md, session 15)."""
+    touched = np.asarray(coverage) > 0
+    padded = np.pad(touched, 1, constant_values=False)
+    ny, nx = touched.shape
+    near = np.zeros_like(touched)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            near |= padded[dy:dy + ny, dx:dx + nx]
+    return near
 
 
 def _boundary(mask: np.ndarray) -> np.ndarray:
@@ -56,6 +76,9 @@ def compare(volume: np.ndarray, grid: VoxelGrid, truth_depth: np.ndarray, truth_
     out["recall_10cm"] = (float((np.abs(signed_found) <= GOOD_DEPTH_M).sum() / occupied.sum()) if occupied.any()
                           else math.nan)
     out["false_positive_rate"] = float(maps.detected[empty].mean()) if empty.any() else math.nan
+    outline = outline_columns(truth_coverage)
+    for key, part in (("false_positive_outline_rate", outline), ("false_positive_far_rate", ~outline)):
+        out[key] = float((maps.detected & empty & part).sum() / empty.sum()) if empty.any() else math.nan
     out["depth_signed_median_m"] = float(np.median(signed_found)) if found.any() else math.nan
     if occupied.any():
         signed = maps.peak_depth_m[occupied] - truth_depth[occupied]

@@ -65,6 +65,21 @@ def test_compare_reports_recall_false_positives_and_signed_depth():
     assert compare(far, GRID, depth, albedo, coverage)["recall_10cm"] == 0.0
 
 
+def test_false_positives_split_into_the_outline_and_phantoms_away_from_the_object():
+    depth, albedo, coverage = _truth(4)  # the board covers rows 1-3, columns 2-5 at their centres
+    coverage[1:4, 6] = 0.3  # its edge crosses column 6 without reaching the centres there
+    volume = _volume_with_board(depth_index=4)
+    volume[4, 2, 6] = 0.8  # the edge column, partly covered: the outline one column too wide
+    volume[4, 2, 7] = 0.8  # beside it, wholly empty: still the outline
+    volume[4, 5, 0] = 0.8  # two columns from anything covered: a phantom surface
+    metrics = compare(volume, GRID, depth, albedo, coverage)
+    empty = int((~np.isfinite(depth)).sum())
+    assert metrics["false_positive_outline_rate"] == pytest.approx(2 / empty)
+    assert metrics["false_positive_far_rate"] == pytest.approx(1 / empty)
+    assert metrics["false_positive_rate"] == pytest.approx(
+        metrics["false_positive_outline_rate"] + metrics["false_positive_far_rate"])
+
+
 def test_compare_with_nothing_detected_has_no_depth_bias():
     depth, albedo, coverage = _truth()
     metrics = compare(np.zeros(GRID.shape, np.float32), GRID, depth, albedo, coverage)
