@@ -16,6 +16,12 @@ mkdir -p "$RUN"
 "$NLOSPIPE" reconstruct "$RUN/capture.zarr" --calibration "$RUN/calib.zarr" -o "$RUN/volume.zarr" --overwrite
 "$NLOSPIPE" render "$RUN/volume.zarr" -o "$RUN/figures" --overwrite
 "$NLOSPIPE" evaluate "$RUN/volume.zarr" --truth "$RUN/capture.zarr"
+# how much lateral shape the 10-frame capture holds, in noise units (why the depth map is a blob;
+# docs/reconstruct.md, "PMD captures"); the Python beside NLOSPIPE, where there is one
+PYTHON="$(dirname "$NLOSPIPE")/python"
+[ -x "$PYTHON" ] || PYTHON=python3
+"$PYTHON" "$(dirname "$0")/lateral_information.py" "$RUN/capture.zarr" --calibration "$RUN/calib.zarr" \
+  --volume "$RUN/volume.zarr" --json "$RUN/figures/lateral_information.json"
 # pre-factored: recover the transient first (Tikhonov), then ||L (A P v - i)|| with A the i-step's stored
 # time response and L the metric of its noise (docs/reconstruct.md); compared with the joint volume above
 "$NLOSPIPE" prefactor "$RUN/capture.zarr" --calibration "$RUN/calib.zarr" -o "$RUN/transient.zarr" --method tikhonov --overwrite
