@@ -16,12 +16,17 @@ mkdir -p "$RUN"
 "$NLOSPIPE" reconstruct "$RUN/capture.zarr" --calibration "$RUN/calib.zarr" -o "$RUN/volume.zarr" --overwrite
 "$NLOSPIPE" render "$RUN/volume.zarr" -o "$RUN/figures" --overwrite
 "$NLOSPIPE" evaluate "$RUN/volume.zarr" --truth "$RUN/capture.zarr"
-# how much lateral shape the 10-frame capture holds, in noise units (why the depth map is a blob;
-# docs/reconstruct.md, "PMD captures"); the Python beside NLOSPIPE, where there is one
-PYTHON="$(dirname "$NLOSPIPE")/python"
-[ -x "$PYTHON" ] || PYTHON=python3
-"$PYTHON" "$(dirname "$0")/lateral_information.py" "$RUN/capture.zarr" --calibration "$RUN/calib.zarr" \
-  --volume "$RUN/volume.zarr" --json "$RUN/figures/lateral_information.json"
+# how well the 10-frame capture tells the letters from lateral changes of them, in its own noise, and
+# how well the truth and the volume fit it (docs/reconstruct.md, "PMD captures"); run by the Python
+# of the environment NLOSPIPE is installed in, and skipped where that is not found
+NLOSPIPE_PATH="$(command -v "$NLOSPIPE" || true)"
+PYTHON="$(dirname "$(readlink -f "${NLOSPIPE_PATH:-/nonexistent}")")/python"
+if [ -n "$NLOSPIPE_PATH" ] && "$PYTHON" -c "import nlospipe" 2>/dev/null; then
+  "$PYTHON" "$(dirname "$0")/lateral_information.py" "$RUN/capture.zarr" --calibration "$RUN/calib.zarr" \
+    --volume "$RUN/volume.zarr" --json "$RUN/figures/lateral_information.json"
+else
+  echo "skipped scripts/lateral_information.py: no Python with nlospipe beside $NLOSPIPE"
+fi
 # pre-factored: recover the transient first (Tikhonov), then ||L (A P v - i)|| with A the i-step's stored
 # time response and L the metric of its noise (docs/reconstruct.md); compared with the joint volume above
 "$NLOSPIPE" prefactor "$RUN/capture.zarr" --calibration "$RUN/calib.zarr" -o "$RUN/transient.zarr" --method tikhonov --overwrite

@@ -71,10 +71,11 @@ def test_false_positives_split_into_the_outline_and_phantoms_away_from_the_objec
     volume = _volume_with_board(depth_index=4)
     volume[4, 2, 6] = 0.8  # the edge column, partly covered: the outline one column too wide
     volume[4, 2, 7] = 0.8  # beside it, wholly empty: still the outline
+    volume[4, 0, 1] = 0.8  # wholly empty, diagonally beside a wholly covered column: the outline too
     volume[4, 5, 0] = 0.8  # two columns from anything covered: a phantom surface
     metrics = compare(volume, GRID, depth, albedo, coverage)
     empty = int((~np.isfinite(depth)).sum())
-    assert metrics["false_positive_outline_rate"] == pytest.approx(2 / empty)
+    assert metrics["false_positive_outline_rate"] == pytest.approx(3 / empty)
     assert metrics["false_positive_far_rate"] == pytest.approx(1 / empty)
     assert metrics["false_positive_rate"] == pytest.approx(
         metrics["false_positive_outline_rate"] + metrics["false_positive_far_rate"])

@@ -1,5 +1,5 @@
-"""``scripts/lateral_information.py`` on a small-rig capture: the noise estimate, and distances
-that are zero for the truth itself and grow as the truth is moved further."""
+"""``scripts/lateral_information.py``: the noise-weighted distances, the lateral changes of the
+truth, and the script on a small-rig capture with its own noise."""
 
 from __future__ import annotations
 
@@ -32,25 +32,58 @@ def capture(tmp_path_factory, small_rig_path):
     return Path(capture), Path(calibration), folder
 
 
-def test_distances_are_zero_for_the_truth_and_full_for_an_empty_volume():
+def test_distances_weigh_each_datum_by_its_own_noise():
     script = _script()
-    forward = lambda v: np.asarray(v, np.float64).ravel()[:50] * np.arange(1, 51)  # noqa: E731
+    rng = np.random.default_rng(0)
+    matrix = rng.random((40, 50))
+    forward = lambda v: matrix @ np.asarray(v, np.float64).ravel()  # noqa: E731
     truth = np.zeros((2, 5, 5), np.float32)
     truth[0, 1:3, 1:3] = 1.0
-    data = forward(truth) + 0.1
-    head, rows = script.distances(forward, data, truth, [("same", truth), ("empty", np.zeros_like(truth))])
-    assert head["sigma2"] > 0 and rows[0]["dchi2_truth_scale"] == pytest.approx(0.0, abs=1e-9)
-    assert rows[1]["dchi2_best_scale"] == pytest.approx(head["truth_signal"])  # nothing explains nothing
+    variance = rng.uniform(0.5, 4.0, 40)
+    data = 3.0 * forward(truth) + rng.normal(0, np.sqrt(variance))
+    other = np.roll(truth, 1, axis=2)
+    head, rows = script.distances(forward, data, truth, [("same", truth), ("doubled", 2 * truth), ("other", other)],
+                                  [("a volume", other)], variance)
+    s = head["truth_scale"]
+    assert s == pytest.approx(np.sum(forward(truth) * data / variance) / np.sum(forward(truth) ** 2 / variance))
+    assert head["truth_chi2_per_datum"] == pytest.approx(np.sum((s * forward(truth) - data) ** 2 / variance) / 40)
+    same, doubled, moved, fit = rows
+    assert same["dchi2"] == pytest.approx(0.0, abs=1e-9)
+    # twice the truth, at the truth's scale, is off by the truth's own signal
+    assert doubled["dchi2"] == pytest.approx(np.sum((s * forward(truth)) ** 2 / variance))
+    assert doubled["dchi2_best_scale"] == pytest.approx(0.0, abs=1e-6) and doubled["best_scale"] == pytest.approx(0.5)
+    assert moved["dchi2"] == pytest.approx(np.sum((s * forward(other) - s * forward(truth)) ** 2 / variance))
+    k = fit["scale"]
+    assert fit["chi2_per_datum"] == pytest.approx(np.sum((k * forward(other) - data) ** 2 / variance) / 40)
 
 
-def test_the_script_on_a_simulated_capture(capture, capsys):
+def test_the_changes_act_on_columns_and_shift_zeros_in():
+    script = _script()
+    volume = np.zeros((4, 5, 6), np.float32)
+    for x in range(1, 4):  # a tilted strip: its depth steps with x
+        volume[x - 1, 2, x] = 1.0
+    changes = dict(script.perturbations(volume))
+    grown, shrunk = changes["grown by one column"], changes["shrunk by one column"]
+    assert np.array_equal(grown[:, 2, 1:4], volume[:, 2, 1:4])  # the truth's own columns keep their profiles
+    assert grown[:, 1, 2].tolist() == [0.0, 1.0, 0.0, 0.0]  # a new column takes its neighbour's depth
+    assert grown[:, 2, 0].tolist() == [1.0, 0.0, 0.0, 0.0] and grown[:, 2, 4].tolist() == [0.0, 0.0, 1.0, 0.0]
+    assert not shrunk.any()  # a strip one column wide is all boundary
+    assert np.array_equal(changes["a halo of 0.3"], volume + np.float32(0.3) * (grown - volume))
+    wide = np.zeros((1, 3, 4), np.float32)
+    wide[0, :, 3] = 1.0
+    assert not dict(script.perturbations(wide))["shifted +1 column in x"].any()  # no wrap-around
+    assert dict(script.perturbations(wide))["shifted -1 column in x"][0, :, 2].tolist() == [1.0, 1.0, 1.0]
+
+
+def test_the_script_on_a_simulated_capture_uses_its_noise(capture, capsys):
     store, calibration, folder = capture
     out = _script().main([str(store), "--calibration", str(calibration), "--json", str(folder / "out.json")])
-    rows = {row["perturbation"]: row for row in out["rows"]}
-    assert 0 < out["truth_relative_residual"] < 1
+    rows = {row["change"]: row for row in out["rows"] if "change" in row}
+    assert out["noise"] == "the capture's own noise"
+    assert 0 < out["truth_chi2_per_datum"] < out["empty_chi2_per_datum"]
     for axis in ("x", "y"):
         one, two = rows[f"shifted +1 column in {axis}"], rows[f"shifted +2 columns in {axis}"]
-        assert 0 < one["dchi2_truth_scale"] < two["dchi2_truth_scale"]
+        assert 0 < one["dchi2"] < two["dchi2"]
     assert json.loads((folder / "out.json").read_text())["rows"] == out["rows"]
     assert "blurred laterally" in capsys.readouterr().out
 
