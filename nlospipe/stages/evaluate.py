@@ -8,8 +8,8 @@ others). The headline numbers, as a user sees them with the default detection:
   within 10 cm of the truth;
 * ``false_positive_rate``: fraction of the empty columns that are detected; the sum of
   ``false_positive_outline_rate`` (those a true surface covers in part, or beside a column it
-  covers in part or in whole: the object drawn one column too wide) and ``false_positive_far_rate`` (the others: phantom
-  surfaces away from the object);
+  covers in part or in whole: the object drawn one column too wide) and
+  ``false_positive_far_rate`` (the others: phantom surfaces away from the object);
 * ``depth_signed_median_m``: median of ``peak depth - true depth`` over the detected occupied
   columns (a systematic bias shows here; NaN when none is detected).
 
