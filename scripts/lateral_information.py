@@ -29,8 +29,11 @@ change ``u`` of the truth, it prints
     \\Delta\\chi^2(u) = \\sum_k \\frac{(s A u - s A v)_k^2}{\\sigma_k^2}
 
 (and the same with ``u`` at the scale that brings ``s A u`` nearest to ``s A v``). That is the
-expected gain in ``chi^2`` of the truth over ``u`` on data the truth made: about 1 is within the
-noise, 25 is five standard deviations. The changes:
+expected gain in ``chi^2`` of the truth over ``u`` on data the truth made through this model:
+about 1 is within the noise, 25 is five standard deviations. It says how well an exact model
+would tell ``u`` from the truth. Where the truth's own ``chi^2 / N`` is well above 1, the model
+misses the data by more than that, and on the actual data the truth need not beat ``u``. The
+changes:
 
 * the truth shifted by one or two columns along x or y (zeros shifted in);
 * grown by one column: each column beside the truth's columns (4-neighbourhood) takes, at every

@@ -88,6 +88,26 @@ def test_the_script_on_a_simulated_capture_uses_its_noise(capture, capsys):
     assert "blurred laterally" in capsys.readouterr().out
 
 
+def test_the_noise_variance_matches_the_scatter_between_two_captures(capture, small_rig_path):
+    """Two captures of one scene with other noise seeds: their whitened data differ by noise alone,
+    so ``(d1 - d2)^2 / (var1 + var2)`` averages 1 where the variances have the right scale (frames,
+    pixel gains, patch counts, W)."""
+    from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
+    from nlospipe.stores.store import open_store
+
+    script = _script()
+    store, calibration, folder = capture
+    other = write_capture(load_rig(small_rig_path), SceneSettings("letters", 10, 1), folder / "capture-seed1.zarr")
+    settings = ReconstructSettings()
+    data, variances = [], []
+    for path in (store, Path(other)):
+        problem = load_problem(path, calibration, settings)
+        data.append(np.asarray(problem.data, np.float64))
+        variances.append(script.capture_noise_variance(problem, open_store(path), open_store(calibration), settings))
+    ratio = (data[0] - data[1]) ** 2 / (variances[0] + variances[1])
+    assert np.mean(ratio) == pytest.approx(1.0, abs=0.1)
+
+
 def test_a_store_without_a_scene_is_refused(tmp_path):
     script = _script()
 
