@@ -3,7 +3,7 @@
 Usage (from the repository root, after ``make demo`` or ``make setup``):
 
     .venv/bin/python scripts/lateral_information.py run/capture.zarr --calibration run/calib.zarr \
-        [--volume run/volume.zarr ...] [--json OUT.json]
+        [--volume run/volume.zarr ...] [--facets] [--json OUT.json]
 
 A simulated capture (or transient) store knows its scene. The script builds the data term that
 ``reconstruct`` fits with its defaults (``W C P`` with a calibration, the noise-weighted ``P`` for a
@@ -41,6 +41,11 @@ changes:
 * shrunk by one column: the truth's boundary columns emptied;
 * a halo: the grown columns at :data:`HALO_SHARE` of those values;
 * blurred laterally by a Gaussian.
+
+``--facets`` (a capture with its calibration) puts the volumes through ``W C P`` with ``P`` built
+of flat facets facing the wall, each spreading its light over the paths its face spans
+(:func:`nlospipe.forward.facets.build_facet_sparse` with zero slopes), instead of ``reconstruct``'s
+point voxels: how much of the truth's misfit is the point model's.
 """
 
 from __future__ import annotations
@@ -95,6 +100,20 @@ def capture_noise_variance(problem, capture, calibration, settings: ReconstructS
     with np.errstate(divide="ignore", invalid="ignore"):
         per_patch = np.where(counts[:, None] > 0, mean_variance / counts[:, None], np.inf)
     return per_patch @ (w**2).T
+
+
+def flat_facet_operator(problem, capture, calibration, settings: ReconstructSettings):
+    """``W C P`` with ``P`` of flat facets (module docstring) on the problem's geometry and bins."""
+    from nlospipe.forward.facets import build_facet_sparse
+    from nlospipe.forward.operator import SparseTransport
+    from nlospipe.forward.pmd import measurement_operator
+
+    paired = read_capture_inputs(capture, calibration)
+    first, last = problem.info["time_bins"]
+    whitened, _ = whitening(paired.correlation[:, first:last], settings.whiten)
+    geometry = problem.geometry
+    matrix = build_facet_sparse(geometry, np.zeros((int(geometry.active_mask().sum()), 2)), 1, footprint=True)
+    return measurement_operator(whitened, SparseTransport(matrix, oshape=geometry.oshape, ishape=geometry.ishape))
 
 
 def shifted(volume: np.ndarray, step: int, axis: int) -> np.ndarray:
@@ -167,16 +186,22 @@ def main(argv=None) -> dict:
     parser.add_argument("store", type=Path, help="simulated capture or transient store")
     parser.add_argument("--calibration", type=Path, default=None, help="calibration store (for a capture)")
     parser.add_argument("--volume", type=Path, action="append", default=[], help="volume store to add to the table")
+    parser.add_argument("--facets", action="store_true", help="P of flat facets instead of point voxels (a capture)")
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = parser.parse_args(argv)
+    if args.facets and args.calibration is None:
+        raise SystemExit("--facets: for a capture with its --calibration")
     settings = ReconstructSettings()
     problem = load_problem(args.store, args.calibration, settings)
     shape = problem.grid.shape
+    store = open_store(args.store)
+    data_op = problem.data_op
+    if args.facets:  # the data term's zeros (empty patches) get no weight below, so the operator needs no mask
+        data_op = flat_facet_operator(problem, store, open_store(args.calibration, "calibration"), settings)
 
     def forward(volume):
-        return problem.data_op.forward(np.asarray(volume, np.float32).reshape(shape)).astype(np.float64)
+        return data_op.forward(np.asarray(volume, np.float32).reshape(shape)).astype(np.float64)
 
-    store = open_store(args.store)
     truth = true_volume(store, problem.grid)
     variance = None
     if args.calibration is not None:
@@ -195,7 +220,7 @@ def main(argv=None) -> dict:
         if "volume" in row:
             print(f"volume {row['volume']}: chi^2 per datum {row['chi2_per_datum']:.3f} at its best scale "
                   f"{row['scale']:.3g}")
-    out = {"store": str(args.store), "noise": noise, **head, "rows": rows}
+    out = {"store": str(args.store), "noise": noise, "facets": bool(args.facets), **head, "rows": rows}
     if args.json is not None:
         args.json.write_text(json.dumps(out, indent=1))
     return out

@@ -108,6 +108,17 @@ def test_the_noise_variance_matches_the_scatter_between_two_captures(capture, sm
     assert np.mean(ratio) == pytest.approx(1.0, abs=0.1)
 
 
+def test_flat_facets_fit_the_truth_at_least_as_well_as_point_voxels(capture):
+    store, calibration, _ = capture
+    script = _script()
+    points = script.main([str(store), "--calibration", str(calibration)])
+    facets = script.main([str(store), "--calibration", str(calibration), "--facets"])
+    assert facets["facets"] and not points["facets"]
+    assert 0 < facets["truth_chi2_per_datum"] <= points["truth_chi2_per_datum"]
+    with pytest.raises(SystemExit, match="--facets: for a capture"):
+        script.main([str(store), "--facets"])
+
+
 def test_a_store_without_a_scene_is_refused(tmp_path):
     script = _script()
 
