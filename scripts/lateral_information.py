@@ -85,14 +85,20 @@ def true_volume(store, grid) -> np.ndarray:
         "reflectance"]
 
 
-def capture_noise_variance(problem, capture, calibration, settings: ReconstructSettings) -> np.ndarray:
+def whitened_correlation(problem, paired, settings: ReconstructSettings) -> tuple[np.ndarray, np.ndarray]:
+    """``(W C, W)`` of the problem's data term: C of ``paired`` (the capture's inputs) on the kept bins."""
+    first, last = problem.info["time_bins"]
+    return whitening(paired.correlation[:, first:last], settings.whiten)
+
+
+def capture_noise_variance(problem, capture, paired, settings: ReconstructSettings) -> np.ndarray:
     """Variance (patches, whitened rank) of each datum of the whitened joint data term, from the
-    capture's variance (module docstring); ``inf`` where a patch has no usable pixel."""
-    paired = read_capture_inputs(capture, calibration)
+    capture's variance (module docstring); ``paired`` is the capture's inputs
+    (:func:`nlospipe.reconstruction.inputs.read_capture_inputs`); ``inf`` where a patch has no
+    usable pixel."""
     if paired.variance is None or paired.frames is None:
         raise SystemExit(f"{capture.path}: the capture holds no per-pixel variance and frame count")
-    first, last = problem.info["time_bins"]
-    _, w = whitening(paired.correlation[:, first:last], settings.whiten)
+    _, w = whitened_correlation(problem, paired, settings)
     scale = exposure_scale(capture, problem.rig) * pixel_gain(problem.rig, paired.pixel_index)
     variance = paired.variance / float(paired.frames) / scale[:, None] ** 2
     usable = np.all(np.isfinite(paired.measurements), axis=1) & ~paired.saturated
@@ -102,15 +108,13 @@ def capture_noise_variance(problem, capture, calibration, settings: ReconstructS
     return per_patch @ (w**2).T
 
 
-def flat_facet_operator(problem, capture, calibration, settings: ReconstructSettings):
+def flat_facet_operator(problem, paired, settings: ReconstructSettings):
     """``W C P`` with ``P`` of flat facets (module docstring) on the problem's geometry and bins."""
     from nlospipe.forward.facets import build_facet_sparse
     from nlospipe.forward.operator import SparseTransport
     from nlospipe.forward.pmd import measurement_operator
 
-    paired = read_capture_inputs(capture, calibration)
-    first, last = problem.info["time_bins"]
-    whitened, _ = whitening(paired.correlation[:, first:last], settings.whiten)
+    whitened, _ = whitened_correlation(problem, paired, settings)
     geometry = problem.geometry
     matrix = build_facet_sparse(geometry, np.zeros((int(geometry.active_mask().sum()), 2)), 1, footprint=True)
     return measurement_operator(whitened, SparseTransport(matrix, oshape=geometry.oshape, ishape=geometry.ishape))
@@ -195,17 +199,19 @@ def main(argv=None) -> dict:
     problem = load_problem(args.store, args.calibration, settings)
     shape = problem.grid.shape
     store = open_store(args.store)
+    paired = None if args.calibration is None else read_capture_inputs(store, open_store(args.calibration,
+                                                                                          "calibration"))
     data_op = problem.data_op
     if args.facets:  # the data term's zeros (empty patches) get no weight below, so the operator needs no mask
-        data_op = flat_facet_operator(problem, store, open_store(args.calibration, "calibration"), settings)
+        data_op = flat_facet_operator(problem, paired, settings)
 
     def forward(volume):
         return data_op.forward(np.asarray(volume, np.float32).reshape(shape)).astype(np.float64)
 
     truth = true_volume(store, problem.grid)
     variance = None
-    if args.calibration is not None:
-        variance = capture_noise_variance(problem, store, open_store(args.calibration, "calibration"), settings)
+    if paired is not None:
+        variance = capture_noise_variance(problem, store, paired, settings)
         variance = np.where(np.asarray(problem.data) == 0, np.inf, variance)  # the data term's own zeros
     volumes = [(str(path), open_store(path, "volume").array("volume")) for path in args.volume]
     head, rows = distances(forward, problem.data, truth, list(perturbations(truth)), volumes, variance)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import ndimage
 
 from nlospipe.grid import VoxelGrid
 from nlospipe.reconstruction.surface import DEFAULT_RELATIVE, surface_maps
@@ -33,14 +34,7 @@ def outline_columns(coverage: np.ndarray) -> np.ndarray:
     positives of the outline (the object drawn one column too wide), not phantom surfaces. On the
     default validation volumes all but 2-11 of the 19-73 false-positive columns of each scene lie
     there (docs/benchmarks.md, session 15)."""
-    touched = np.asarray(coverage) > 0
-    padded = np.pad(touched, 1, constant_values=False)
-    ny, nx = touched.shape
-    near = np.zeros_like(touched)
-    for dy in (0, 1, 2):
-        for dx in (0, 1, 2):
-            near |= padded[dy:dy + ny, dx:dx + nx]
-    return near
+    return ndimage.binary_dilation(np.asarray(coverage) > 0, structure=np.ones((3, 3), bool))
 
 
 def _boundary(mask: np.ndarray) -> np.ndarray:

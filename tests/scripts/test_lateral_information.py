@@ -92,6 +92,7 @@ def test_the_noise_variance_matches_the_scatter_between_two_captures(capture, sm
     """Two captures of one scene with other noise seeds: their whitened data differ by noise alone,
     so ``(d1 - d2)^2 / (var1 + var2)`` averages 1 where the variances have the right scale (frames,
     pixel gains, patch counts, W)."""
+    from nlospipe.reconstruction.inputs import read_capture_inputs
     from nlospipe.reconstruction.problem import ReconstructSettings, load_problem
     from nlospipe.stores.store import open_store
 
@@ -103,7 +104,9 @@ def test_the_noise_variance_matches_the_scatter_between_two_captures(capture, sm
     for path in (store, Path(other)):
         problem = load_problem(path, calibration, settings)
         data.append(np.asarray(problem.data, np.float64))
-        variances.append(script.capture_noise_variance(problem, open_store(path), open_store(calibration), settings))
+        capture_store = open_store(path)
+        paired = read_capture_inputs(capture_store, open_store(calibration))
+        variances.append(script.capture_noise_variance(problem, capture_store, paired, settings))
     ratio = (data[0] - data[1]) ** 2 / (variances[0] + variances[1])
     assert np.mean(ratio) == pytest.approx(1.0, abs=0.1)
 
