@@ -108,16 +108,24 @@ def capture_noise_variance(problem, capture, paired, settings: ReconstructSettin
     return per_patch @ (w**2).T
 
 
+def flat_facet_matrix(problem):
+    """``P`` of flat facets facing the wall (module docstring) on the problem's geometry and bins:
+    CSR, (patches x bins, voxels of the grid)."""
+    from nlospipe.forward.facets import build_facet_sparse
+
+    geometry = problem.geometry
+    return build_facet_sparse(geometry, np.zeros((int(geometry.active_mask().sum()), 2)), 1, footprint=True)
+
+
 def flat_facet_operator(problem, paired, settings: ReconstructSettings):
     """``W C P`` with ``P`` of flat facets (module docstring) on the problem's geometry and bins."""
-    from nlospipe.forward.facets import build_facet_sparse
     from nlospipe.forward.operator import SparseTransport
     from nlospipe.forward.pmd import measurement_operator
 
     whitened, _ = whitened_correlation(problem, paired, settings)
     geometry = problem.geometry
-    matrix = build_facet_sparse(geometry, np.zeros((int(geometry.active_mask().sum()), 2)), 1, footprint=True)
-    return measurement_operator(whitened, SparseTransport(matrix, oshape=geometry.oshape, ishape=geometry.ishape))
+    return measurement_operator(whitened, SparseTransport(flat_facet_matrix(problem), oshape=geometry.oshape,
+                                                          ishape=geometry.ishape))
 
 
 def shifted(volume: np.ndarray, step: int, axis: int) -> np.ndarray:

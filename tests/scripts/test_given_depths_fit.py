@@ -1,0 +1,75 @@
+"""``scripts/given_depths_fit.py``: the exact bounded fit, the layer voxels, and the script on a
+small-rig capture."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.optimize import lsq_linear
+
+from nlospipe.rig.config import load_rig
+from nlospipe.stages.simulate import SceneSettings, write_capture, write_true_calibration
+
+SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "given_depths_fit.py"
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("given_depths_fit", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory, small_rig_path):
+    folder = tmp_path_factory.mktemp("given_depths")
+    rig = load_rig(small_rig_path)
+    capture = write_capture(rig, SceneSettings("letters", 10, 0), folder / "capture.zarr")
+    calibration = write_true_calibration(rig, folder / "calib.zarr")
+    return Path(capture), Path(calibration), folder
+
+
+def test_the_bounded_fit_is_the_exact_minimiser():
+    script = _script()
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(60, 12)) * rng.uniform(0.01, 100, 12)  # badly scaled columns
+    a[:, 5] = 0.0  # a column no datum sees
+    b = a @ rng.uniform(-0.5, 1.5, 12) + rng.normal(0, 0.1, 60)
+    fit = script.bounded_fit(a, b, 1.0)
+    reference = lsq_linear(a, b, bounds=(0.0, 1.0), method="trf", tol=1e-12, max_iter=10000).x
+    assert fit[5] == 0.0 and np.all(fit >= 0) and np.all(fit <= 1 + 1e-12)
+    assert np.sum((a @ fit - b) ** 2) == pytest.approx(np.sum((a @ reference - b) ** 2), rel=1e-8)
+    assert np.delete(fit, 5) == pytest.approx(np.delete(reference, 5), abs=1e-6)
+
+
+def test_layer_voxels_take_whole_layers_where_the_truth_is():
+    script = _script()
+    truth = np.zeros((4, 3, 5))
+    truth[1, 0, 0] = 0.5
+    truth[3, 2, 4] = 1.0
+    active = np.ones(truth.shape, bool)
+    active[1, 1, :] = False  # pruned voxels stay out
+    voxels = script.layer_voxels(truth, active)
+    z = voxels // 15
+    assert sorted(set(z.tolist())) == [1, 3] and voxels.size == 15 + 10
+    assert not np.isin(np.ravel_multi_index((1, 1, 2), truth.shape), voxels)
+
+
+def test_the_script_on_a_simulated_capture(capture, capsys):
+    store, calibration, folder = capture
+    out = _script().main([str(store), "--calibration", str(calibration), "--map", "--json", str(folder / "out.json")])
+    # the exact minimiser over a set that holds the clipped, scaled truth fits at least as well as it
+    assert out["fit_chi2_per_datum"] <= out["truth_chi2_per_datum"] + 1e-9
+    assert out["truth_scale"] > 0 and out["truth_missing_from_layers"] == pytest.approx(0.0, abs=1e-6)
+    assert 0 <= out["recall_10cm"] <= 1 and out["data_distance_chi2"] >= 0
+    assert json.loads((folder / "out.json").read_text())["voxels"] == out["voxels"]
+    printed = capsys.readouterr().out
+    assert "chi^2 per datum: the fit" in printed and "layer " in printed
+    with pytest.raises(SystemExit, match="--max-gb"):
+        _script().main([str(store), "--calibration", str(calibration), "--max-gb", "1e-9"])
+    with pytest.raises(SystemExit, match="--upper must be positive"):
+        _script().main([str(store), "--calibration", str(calibration), "--upper", "0"])
