@@ -32,6 +32,12 @@ the volume and close in the data, the capture does not determine the lateral sha
 depths given: that shape has to come from priors. ``--map`` draws each layer: ``#`` true columns,
 ``+`` true columns below 0.3, ``@`` fitted voxels above 0.5, ``o`` above 0.1.
 
+``--binary`` tests the prior "each layer is flat and of one albedo": it draws each layer as a mask
+at one albedo fitted to it and improves the drawing by single-voxel flips while any lowers
+``chi^2`` (:func:`binary_descent`), once from the truth's own mask (voxels at least
+``OCCUPIED_COVERAGE`` covered) and once from the fit's voxels above 0.5. Where the second ends
+below the first, the data prefer another drawing to the letters even under that prior.
+
 The dense ``A`` takes ``8 x data x voxels`` bytes (1.2 GB on the paper rig: 85 968 data, 1 800
 voxels); the script refuses above ``--max-gb``.
 """
@@ -56,7 +62,7 @@ from nlospipe.reconstruction.metrics import compare  # noqa: E402
 from nlospipe.reconstruction.problem import ReconstructSettings, load_problem  # noqa: E402
 from nlospipe.reconstruction.surface import default_detection  # noqa: E402
 from nlospipe.scenes.catalog import build_scene  # noqa: E402
-from nlospipe.scenes.truth import ground_truth  # noqa: E402
+from nlospipe.scenes.truth import OCCUPIED_COVERAGE, ground_truth  # noqa: E402
 from nlospipe.stores.store import open_store  # noqa: E402
 
 
@@ -78,22 +84,51 @@ def dense_columns(matrix, voxels: np.ndarray, whitened: np.ndarray, patches: int
     return out
 
 
-def bounded_fit(weighted_columns: np.ndarray, weighted_data: np.ndarray, upper: float) -> np.ndarray:
-    """``argmin_{0 <= v <= upper} ||weighted_columns v - weighted_data||^2``, exactly (module
-    docstring): bounded-variable least squares on the Cholesky factor of the Gram matrix. Columns
-    that are all zero get 0."""
-    norms = np.linalg.norm(weighted_columns, axis=0)
+def bounded_fit(gram: np.ndarray, rhs: np.ndarray, upper: float) -> np.ndarray:
+    """``argmin_{0 <= v <= upper} v^T gram v - 2 rhs^T v``, exactly (module docstring), for
+    ``gram = A^T A`` and ``rhs = A^T b``: bounded-variable least squares on the Cholesky factor of
+    the Gram matrix with unit diagonal. Voxels that no datum sees (zero diagonal) get 0."""
+    norms = np.sqrt(np.clip(np.diag(gram), 0.0, None))
     used = norms > 0
-    a = weighted_columns[:, used] / norms[used]  # unit columns: the Gram matrix is well scaled
-    gram = a.T @ a
-    gram[np.diag_indices_from(gram)] += 1e-12 * len(gram)  # a floor for exactly dependent columns
-    factor, _ = cho_factor(gram, lower=True)
+    scaled = gram[np.ix_(used, used)] / np.outer(norms[used], norms[used])  # well scaled
+    scaled[np.diag_indices_from(scaled)] += 1e-12 * len(scaled)  # a floor for exactly dependent columns
+    factor, _ = cho_factor(scaled, lower=True)
     lower = np.tril(factor)
-    rhs = solve_triangular(lower, a.T @ weighted_data, lower=True)
-    x = lsq_linear(lower.T, rhs, bounds=(0.0, upper * norms[used]), method="bvls").x
-    v = np.zeros(weighted_columns.shape[1])
+    target = solve_triangular(lower, rhs[used] / norms[used], lower=True)
+    x = lsq_linear(lower.T, target, bounds=(0.0, upper * norms[used]), method="bvls").x
+    v = np.zeros(gram.shape[0])
     v[used] = np.clip(x / norms[used], 0.0, upper)  # BVLS's bounds hold up to rounding
     return v
+
+
+def layer_albedos(gram: np.ndarray, rhs: np.ndarray, layer: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per voxel, the albedo of its layer that fits best when each layer is ``mask`` at one albedo
+    (least squares in the layers' albedos; ``layer``: each voxel's layer number, 0..L-1)."""
+    basis = np.zeros((mask.size, int(layer.max()) + 1))
+    basis[np.flatnonzero(mask), layer[mask]] = 1.0
+    albedo = np.linalg.lstsq(basis.T @ gram @ basis, basis.T @ rhs, rcond=None)[0]
+    return albedo[layer]
+
+
+def binary_descent(gram: np.ndarray, rhs: np.ndarray, layer: np.ndarray, mask: np.ndarray,
+                   max_flips: int = 10_000) -> tuple[np.ndarray, np.ndarray, int]:
+    """A binary drawing: each layer ``mask`` at one albedo (:func:`layer_albedos`), improved by
+    flipping the single voxel that lowers ``v^T gram v - 2 rhs^T v`` most, the albedos fitted
+    again after each flip, until no flip lowers it. Flipping voxel ``j`` by ``d`` (its layer's
+    albedo, signed) changes the objective by ``2 d (gram v - rhs)_j + d^2 gram_jj``. Returns
+    ``(mask, v, flips)``."""
+    mask = mask.copy()
+    diagonal = np.diag(gram)
+    for flips in range(max_flips + 1):
+        albedo = layer_albedos(gram, rhs, layer, mask)
+        v = np.where(mask, albedo, 0.0)
+        step = np.where(mask, -albedo, albedo)
+        change = 2 * step * (gram @ v - rhs) + step * step * diagonal
+        j = int(np.argmin(change))
+        if change[j] >= -1e-9 * max(float(np.abs(rhs).max()), 1.0) or flips == max_flips:
+            return mask, v, flips
+        mask[j] = ~mask[j]
+    raise AssertionError("unreachable")
 
 
 def layer_map(truth: np.ndarray, fit: np.ndarray) -> str:
@@ -114,6 +149,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--calibration", type=Path, required=True, help="its calibration store")
     parser.add_argument("--upper", type=float, default=1.0, help="bound of occupancy x albedo (default 1)")
     parser.add_argument("--max-gb", type=float, default=4.0, help="refuse a dense A above this (GB, default 4)")
+    parser.add_argument("--binary", action="store_true",
+                        help="also draw each layer as a mask at one albedo, from the truth's mask and from the fit")
     parser.add_argument("--map", action="store_true", help="draw each layer: the truth beside the fit")
     parser.add_argument("--json", type=Path, default=None, help="also write the numbers here")
     args = parser.parse_args(argv)
@@ -143,30 +180,39 @@ def main(argv=None) -> dict:
                             problem.geometry.n_pixels)
     columns *= root_weight[:, None]
     target = root_weight * data
-    fit = bounded_fit(columns, target, args.upper)
+    gram, rhs, energy = columns.T @ columns, columns.T @ target, float(target @ target)
+    del columns
+
+    def chi2_per_datum(v):
+        return float(v @ gram @ v - 2 * rhs @ v + energy) / n
+
+    fit = bounded_fit(gram, rhs, args.upper)
     seconds = time.perf_counter() - t0
     true_part = truth.reshape(-1)[voxels]
-    at = columns @ true_part
-    scale = float(at @ target / (at @ at))
-    gap = columns @ fit - scale * at
-    out = {"store": str(args.store), "layers": [int(z) for z in np.unique(voxels // (grid.shape[1] * grid.shape[2]))],
+    scale = float(rhs @ true_part / (true_part @ gram @ true_part))
+    gap = fit - scale * true_part
+    plane = grid.shape[1] * grid.shape[2]
+    out = {"store": str(args.store), "layers": [int(z) for z in np.unique(voxels // plane)],
            "voxels": int(voxels.size), "data": n, "upper": args.upper, "seconds": seconds,
-           "fit_chi2_per_datum": float(np.sum((columns @ fit - target) ** 2)) / n,
-           "truth_scale": scale, "truth_chi2_per_datum": float(np.sum((scale * at - target) ** 2)) / n,
+           "fit_chi2_per_datum": chi2_per_datum(fit), "truth_scale": scale,
+           "truth_chi2_per_datum": chi2_per_datum(scale * true_part),
            "truth_missing_from_layers": float(truth.sum() - true_part.sum()),
-           "data_distance_chi2": float(gap @ gap), "volume_l1_distance": float(np.abs(fit - scale * true_part).sum()),
+           "data_distance_chi2": float(gap @ gram @ gap), "volume_l1_distance": float(np.abs(gap).sum()),
            "truth_l1": float(scale * true_part.sum())}
-    volume = np.zeros(grid.size)
-    volume[voxels] = fit
-    volume = volume.reshape(grid.shape)
     gt = ground_truth(build_scene(store.settings["scene"], store.rig["volume"]["min_corner"],
                                   store.rig["volume"]["max_corner"], store.settings.get("seed", 0)), grid,
                       store.settings.get("seed", 0))
     threshold, relative = default_detection(True)
-    metrics = compare(volume.astype(np.float32), grid, gt["depth_m"], gt["albedo"], gt["coverage"], threshold,
-                      relative)
-    out |= {key: metrics[key] for key in ("recall_10cm", "false_positive_rate", "false_positive_outline_rate",
-                                          "false_positive_far_rate", "depth_signed_median_m")}
+
+    def scores(v) -> dict:
+        volume = np.zeros(grid.size, np.float32)
+        volume[voxels] = v
+        metrics = compare(volume.reshape(grid.shape), grid, gt["depth_m"], gt["albedo"], gt["coverage"], threshold,
+                          relative)
+        return {key: metrics[key] for key in ("recall_10cm", "false_positive_rate", "false_positive_outline_rate",
+                                              "false_positive_far_rate", "depth_signed_median_m")}
+
+    out |= scores(fit)
     print(f"{voxels.size} voxels on layers {out['layers']}, {n} data, fitted in {seconds:.1f} s (0 <= v <= "
           f"{args.upper:g}, P of flat facets, weights 1 / sigma^2)")
     print(f"chi^2 per datum: the fit {out['fit_chi2_per_datum']:.4f}, the truth {out['truth_chi2_per_datum']:.4f} "
@@ -176,6 +222,24 @@ def main(argv=None) -> dict:
     print(f"the fit at the default detection (absolute {threshold:g}): recall {out['recall_10cm']:.3f}, false "
           f"positives {out['false_positive_rate']:.3f} (outline {out['false_positive_outline_rate']:.3f}, far "
           f"{out['false_positive_far_rate']:.3f})")
+    if args.binary:
+        layer = np.searchsorted(out["layers"], voxels // plane)
+        true_mask = gt["occupancy"].reshape(-1)[voxels] >= OCCUPIED_COVERAGE
+        out["binary"] = {}
+        for name, start in (("the truth's mask", true_mask), ("the fit's voxels above 0.5", fit > 0.5)):
+            mask, v, flips = binary_descent(gram, rhs, layer, start)
+            start_chi2 = chi2_per_datum(np.where(start, layer_albedos(gram, rhs, layer, start), 0.0))
+            row = {"start_voxels": int(start.sum()), "start_chi2_per_datum": start_chi2, "flips": flips,
+                   "voxels": int(mask.sum()),
+                   "chi2_per_datum": chi2_per_datum(v), "differs_from_truth_mask": int((mask != true_mask).sum()),
+                   **scores(v)}
+            out["binary"][name] = row
+            print(f"binary drawing from {name} ({row['start_voxels']} voxels): {flips} flips, chi^2 per datum "
+                  f"{row['chi2_per_datum']:.4f}, {row['differs_from_truth_mask']} voxels off the true mask; recall "
+                  f"{row['recall_10cm']:.3f}, false positives {row['false_positive_rate']:.3f}")
+    volume = np.zeros(grid.size)
+    volume[voxels] = fit
+    volume = volume.reshape(grid.shape)
     if args.map:
         print(layer_map(truth, volume))
     if args.json is not None:
