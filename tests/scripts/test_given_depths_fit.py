@@ -3,34 +3,16 @@ small-rig capture."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.optimize import lsq_linear
-
-from nlospipe.rig.config import load_rig
-from nlospipe.stages.simulate import SceneSettings, write_capture, write_true_calibration
-
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "given_depths_fit.py"
+from script_loader import load_script
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("given_depths_fit", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-@pytest.fixture(scope="module")
-def capture(tmp_path_factory, small_rig_path):
-    folder = tmp_path_factory.mktemp("given_depths")
-    rig = load_rig(small_rig_path)
-    capture = write_capture(rig, SceneSettings("letters", 10, 0), folder / "capture.zarr")
-    calibration = write_true_calibration(rig, folder / "calib.zarr")
-    return Path(capture), Path(calibration), folder
+    return load_script("given_depths_fit")
 
 
 def test_the_bounded_fit_is_the_exact_minimiser():
@@ -76,8 +58,8 @@ def test_layer_voxels_take_whole_layers_where_the_truth_is():
     assert not np.isin(np.ravel_multi_index((1, 1, 2), truth.shape), voxels)
 
 
-def test_the_script_on_a_simulated_capture(capture, capsys):
-    store, calibration, folder = capture
+def test_the_script_on_a_simulated_capture(letters_capture, capsys):
+    store, calibration, folder = letters_capture
     out = _script().main([str(store), "--calibration", str(calibration), "--map", "--binary", "--json",
                           str(folder / "out.json")])
     # the exact minimiser over a set that holds the clipped, scaled truth fits at least as well as it

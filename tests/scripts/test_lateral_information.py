@@ -3,33 +3,19 @@ truth, and the script on a small-rig capture with its own noise."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from script_loader import load_script
 
 from nlospipe.rig.config import load_rig
-from nlospipe.stages.simulate import SceneSettings, write_capture, write_true_calibration
-
-SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "lateral_information.py"
+from nlospipe.stages.simulate import SceneSettings, write_capture
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location("lateral_information", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-@pytest.fixture(scope="module")
-def capture(tmp_path_factory, small_rig_path):
-    folder = tmp_path_factory.mktemp("lateral")
-    rig = load_rig(small_rig_path)
-    capture = write_capture(rig, SceneSettings("letters", 10, 0), folder / "capture.zarr")
-    calibration = write_true_calibration(rig, folder / "calib.zarr")
-    return Path(capture), Path(calibration), folder
+    return load_script("lateral_information")
 
 
 def test_distances_weigh_each_datum_by_its_own_noise():
@@ -75,8 +61,8 @@ def test_the_changes_act_on_columns_and_shift_zeros_in():
     assert dict(script.perturbations(wide))["shifted -1 column in x"][0, :, 2].tolist() == [1.0, 1.0, 1.0]
 
 
-def test_the_script_on_a_simulated_capture_uses_its_noise(capture, capsys):
-    store, calibration, folder = capture
+def test_the_script_on_a_simulated_capture_uses_its_noise(letters_capture, capsys):
+    store, calibration, folder = letters_capture
     out = _script().main([str(store), "--calibration", str(calibration), "--json", str(folder / "out.json")])
     rows = {row["change"]: row for row in out["rows"] if "change" in row}
     assert out["noise"] == "the capture's own noise"
@@ -88,7 +74,7 @@ def test_the_script_on_a_simulated_capture_uses_its_noise(capture, capsys):
     assert "blurred laterally" in capsys.readouterr().out
 
 
-def test_the_noise_variance_matches_the_scatter_between_two_captures(capture, small_rig_path):
+def test_the_noise_variance_matches_the_scatter_between_two_captures(letters_capture, small_rig_path):
     """Two captures of one scene with other noise seeds: their whitened data differ by noise alone,
     so ``(d1 - d2)^2 / (var1 + var2)`` averages 1 where the variances have the right scale (frames,
     pixel gains, patch counts, W)."""
@@ -97,7 +83,7 @@ def test_the_noise_variance_matches_the_scatter_between_two_captures(capture, sm
     from nlospipe.stores.store import open_store
 
     script = _script()
-    store, calibration, folder = capture
+    store, calibration, folder = letters_capture
     other = write_capture(load_rig(small_rig_path), SceneSettings("letters", 10, 1), folder / "capture-seed1.zarr")
     settings = ReconstructSettings()
     data, variances = [], []
@@ -111,8 +97,8 @@ def test_the_noise_variance_matches_the_scatter_between_two_captures(capture, sm
     assert np.mean(ratio) == pytest.approx(1.0, abs=0.1)
 
 
-def test_flat_facets_fit_the_truth_at_least_as_well_as_point_voxels(capture):
-    store, calibration, _ = capture
+def test_flat_facets_fit_the_truth_at_least_as_well_as_point_voxels(letters_capture):
+    store, calibration, _ = letters_capture
     script = _script()
     points = script.main([str(store), "--calibration", str(calibration)])
     facets = script.main([str(store), "--calibration", str(calibration), "--facets"])
