@@ -74,15 +74,26 @@ CROSS = np.array([[[0, 1, 0], [1, 1, 1], [0, 1, 0]]], bool)
 """The 4-neighbourhood in (y, x), one depth step thick."""
 
 
-def true_volume(store, grid) -> np.ndarray:
-    """Occupancy times albedo (grid shape, float32) of the scene a simulated store was made of."""
+def scene_truth(store, grid) -> dict[str, np.ndarray]:
+    """The ground-truth maps and volumes (:func:`nlospipe.scenes.truth.ground_truth`) of the scene
+    a simulated store was made of, on ``grid``."""
     settings = store.settings
     if "scene" not in settings:
         raise SystemExit(f"{store.path}: not a simulated store (it names no scene); the script needs its truth volume")
     box = store.rig["volume"]
     seed = settings.get("seed", 0)
-    return ground_truth(build_scene(settings["scene"], box["min_corner"], box["max_corner"], seed), grid, seed)[
-        "reflectance"]
+    return ground_truth(build_scene(settings["scene"], box["min_corner"], box["max_corner"], seed), grid, seed)
+
+
+def true_volume(store, grid) -> np.ndarray:
+    """Occupancy times albedo (grid shape, float32) of the scene a simulated store was made of."""
+    return scene_truth(store, grid)["reflectance"]
+
+
+def inverse_variance(variance: np.ndarray) -> np.ndarray:
+    """``1 / sigma^2`` per datum, 0 where the variance is infinite or not positive (no weight)."""
+    usable = np.isfinite(variance) & (variance > 0)
+    return np.where(usable, 1.0 / np.where(usable, variance, 1.0), 0.0)
 
 
 def whitened_correlation(problem, paired, settings: ReconstructSettings) -> tuple[np.ndarray, np.ndarray]:
@@ -106,6 +117,13 @@ def capture_noise_variance(problem, capture, paired, settings: ReconstructSettin
     with np.errstate(divide="ignore", invalid="ignore"):
         per_patch = np.where(counts[:, None] > 0, mean_variance / counts[:, None], np.inf)
     return per_patch @ (w**2).T
+
+
+def data_variance(problem, capture, paired, settings: ReconstructSettings) -> np.ndarray:
+    """:func:`capture_noise_variance`, infinite (no weight) where the data term itself is zero (the
+    rows of patches without a usable pixel)."""
+    variance = capture_noise_variance(problem, capture, paired, settings)
+    return np.where(np.asarray(problem.data) == 0, np.inf, variance)
 
 
 def flat_facet_matrix(problem):
@@ -169,7 +187,7 @@ def distances(forward, data: np.ndarray, truth: np.ndarray, changes, volumes=(),
     if variance is None:
         s = best_scale(at, b, np.ones_like(b))
         variance = np.full(b.shape, float(np.sum((s * at - b) ** 2)) / b.size)
-    weight = np.where(np.isfinite(variance) & (variance > 0), 1.0 / np.where(variance > 0, variance, 1.0), 0.0)
+    weight = inverse_variance(variance)
     n = int(np.count_nonzero(weight))
     s = best_scale(at, b, weight)
 
@@ -219,8 +237,7 @@ def main(argv=None) -> dict:
     truth = true_volume(store, problem.grid)
     variance = None
     if paired is not None:
-        variance = capture_noise_variance(problem, store, paired, settings)
-        variance = np.where(np.asarray(problem.data) == 0, np.inf, variance)  # the data term's own zeros
+        variance = data_variance(problem, store, paired, settings)
     volumes = [(str(path), open_store(path, "volume").array("volume")) for path in args.volume]
     head, rows = distances(forward, problem.data, truth, list(perturbations(truth)), volumes, variance)
     noise = "the capture's own noise" if variance is not None else "sigma^2 = the truth's residual per datum"
