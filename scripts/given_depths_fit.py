@@ -81,8 +81,8 @@ def layer_voxels(truth: np.ndarray, active: np.ndarray) -> np.ndarray:
 def dense_columns(matrix, voxels: np.ndarray, whitened: np.ndarray, patches: int, chunk: int = 256) -> np.ndarray:
     """``A = W C P`` on ``voxels``, dense, float64, shape (patches x rank, voxels): column ``j`` is
     ``W C`` applied to every patch's transient of voxel ``j`` (``A[(p, m), j] = sum_t (W C)[m, t]
-    P[(p, t), j]``). ``matrix`` is ``P`` (sparse, (patches x bins, voxels of the grid); electrons per
-    bin per unit of ``v``), ``whitened`` is ``W C`` (rank, bins)."""
+    P[(p, t), j]``). ``matrix`` is ``P`` (sparse, (patches x bins, voxels of the grid), in the units
+    of the problem's data per unit of ``v``), ``whitened`` is ``W C`` (rank, bins)."""
     columns = matrix.tocsc()[:, voxels]
     bins = whitened.shape[1]
     out = np.empty((patches * whitened.shape[0], voxels.size))
